@@ -1,0 +1,45 @@
+"""Top-level typer app and the error boundary: project errors become one line + exit code 2."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from endomd_batch.errors import EndoMDError
+
+app = typer.Typer(
+    name="endomd-batch",
+    help="EndoMD-SLAM over cohorts of colonoscopy RGB-D recordings.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _register() -> None:
+    # Each stage's command lives in its own module; importing it adds it to `app`.
+    from endomd_batch.cli import commands  # noqa: F401
+
+
+def main() -> None:
+    _register()
+    try:
+        app(standalone_mode=False)
+    except EndoMDError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except (typer.Abort, KeyboardInterrupt):
+        print("aborted", file=sys.stderr)
+        sys.exit(130)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except SystemExit:
+        raise
+    except Exception as exc:  # click usage errors
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        raise
