@@ -1,0 +1,11 @@
+# A preset that runs well on a 2-core CPU: quarter resolution and fewer mapping iterations.
+# Used by the demo cohort. Everything not listed is the paper's setting.
+extends: paper.yaml
+device: cpu
+ingest:
+  width_px: 168
+  height_px: 135
+mapping:
+  iterations: 8
+decomposition:
+  transient_per_frame: 250

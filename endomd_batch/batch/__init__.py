@@ -1,0 +1,1 @@
+"""Cohorts: manifests, the job ledger, worker queues."""

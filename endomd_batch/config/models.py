@@ -1,0 +1,136 @@
+"""Every setting of endomd-batch, with units in the names and the paper's defaults.
+
+Defaults equal the paper's section-4 values (configs/paper.yaml states them explicitly as well),
+so a config file only lists what it changes. Unknown keys are rejected (`extra="forbid"`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class IngestSettings(Section):
+    """C3VDv2 → HDF5 frame store (omni → pinhole undistortion, depth decoding)."""
+
+    width_px: int = Field(675, ge=16, le=4096, description="Processed image width (paper: 675).")
+    height_px: int = Field(540, ge=16, le=4096, description="Processed image height (paper: 540).")
+    fov_margin_px: float = Field(
+        1.0,
+        ge=0.0,
+        le=64.0,
+        description="Border of the source image (px) that the pinhole view keeps clear of when "
+        "its focal length is chosen.",
+    )
+    fov_mask_threshold: int = Field(
+        8,
+        ge=0,
+        le=255,
+        description="Source pixels whose RGB stays at or below this value in every sampled frame "
+        "form the scope's black corner mask; the pinhole view is kept inside the rest.",
+    )
+    fov_mask_frames: int = Field(
+        8, ge=1, le=256, description="Frames sampled (evenly) to estimate the corner mask."
+    )
+    depth_edge_rel_tol: float = Field(
+        0.02,
+        ge=0.0,
+        le=1.0,
+        description="Depth is interpolated bilinearly only where the 4 source neighbours agree "
+        "within this fraction of their minimum; elsewhere the nearest valid sample is taken, so "
+        "depth never blends across an edge.",
+    )
+    depth_max_mm: float = Field(
+        100.0, gt=0.0, description="C3VD depth encoding range: value/65535 · depth_max_mm."
+    )
+    compression_level: int = Field(
+        1, ge=0, le=9, description="gzip level of the frame store's chunks (0 = uncompressed)."
+    )
+    workers: int = Field(
+        0, ge=0, le=256, description="Decode threads (0 = one per CPU core)."
+    )
+
+    @model_validator(mode="after")
+    def _even_aspect(self) -> IngestSettings:
+        if self.width_px * 4 < self.height_px or self.height_px * 4 < self.width_px:
+            raise ValueError("width_px/height_px aspect ratio must lie within 1:4 and 4:1")
+        return self
+
+
+class TrackingSettings(Section):
+    """Transient-aware tracking (Eq. 1–2)."""
+
+    transient_gamma: float = Field(
+        2.0, ge=0.0, le=16.0, description="γ in m(u) = max(1 − α^t_{t−1}(u), 0)^γ (Eq. 1)."
+    )
+
+
+class GateSettings(Section):
+    """Reliability gate g_t = [ρ_t ≥ τ_ρ ∧ N_valid ≥ τ_n] (Eq. 3)."""
+
+    min_match_fraction: float = Field(
+        0.15, ge=0.0, le=1.0, description="τ_ρ: minimum fraction of consistent correspondences."
+    )
+    min_valid_pairs: int = Field(
+        500, ge=0, description="τ_n: minimum number of depth-valid correspondence pairs."
+    )
+
+
+class MemorySettings(Section):
+    """Keyframe memory and relocalization (Eq. 4)."""
+
+    enabled: bool = Field(True, description="Off = the paper's baseline row (no gate, no reloc).")
+    candidates: int = Field(
+        10, ge=1, le=1000, description="|C_t|: keyframes retrieved per relocalization attempt."
+    )
+
+
+class MappingSettings(Section):
+    """Static mapping (Eq. 5, 7)."""
+
+    iterations: int = Field(25, ge=0, le=10000, description="Mapping iterations per frame.")
+    lambda_rgb: float = Field(1.0, ge=0.0, description="λ_rgb: weight of the L1 colour loss.")
+    lambda_depth: float = Field(1.0, ge=0.0, description="λ_d: weight of the L1 depth loss.")
+    sh_degree: int = Field(
+        0, ge=0, le=0, description="Spherical-harmonics degree (the paper disables SH: 0 only)."
+    )
+
+
+class DecompositionSettings(Section):
+    """Static–transient decomposition (Eq. 6–9)."""
+
+    enabled: bool = Field(True, description="Off = single static field (ablation).")
+    transient_per_frame: int = Field(
+        1000, ge=1, le=1_000_000, description="N_t: transient Gaussians per frame (Eq. 8)."
+    )
+    w_transient: float = Field(0.01, ge=0.0, description="w_tr: weight of mean(α^t) (Eq. 7).")
+    w_background: float = Field(0.01, ge=0.0, description="w_bg: weight of mean(1 − α^s) (Eq. 7).")
+
+
+class EndoMDConfig(Section):
+    """The resolved configuration of a run; saved beside every output as config.yaml."""
+
+    seed: int = Field(0, ge=0, description="Seed of every random choice of a run.")
+    device: Literal["auto", "cpu", "cuda"] | str = Field(
+        "auto", description="Torch device: auto (cuda if available), cpu, cuda or cuda:N."
+    )
+    ingest: IngestSettings = Field(default_factory=IngestSettings)
+    tracking: TrackingSettings = Field(default_factory=TrackingSettings)
+    gate: GateSettings = Field(default_factory=GateSettings)
+    memory: MemorySettings = Field(default_factory=MemorySettings)
+    mapping: MappingSettings = Field(default_factory=MappingSettings)
+    decomposition: DecompositionSettings = Field(default_factory=DecompositionSettings)
+
+    @model_validator(mode="after")
+    def _device_name(self) -> EndoMDConfig:
+        d = self.device
+        if d not in ("auto", "cpu", "cuda") and not (
+            d.startswith("cuda:") and d[5:].isdigit()
+        ):
+            raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {d!r}")
+        return self
