@@ -1,0 +1,3 @@
+from endomd_batch.cli import main
+
+main()
