@@ -61,9 +61,11 @@ def sequence_config(
 
 def synthesize_missing(m: Manifest, log: Callable[[str], None] = print) -> list[str]:
     """Generate the manifest's synthetic sequences that dataset_root does not have yet."""
+    made: list[str] = []
+    if not m.synthesize:
+        return made
     from endomd_batch.data.synth import SynthSpec, generate_sequence
 
-    made = []
     for entry in m.synthesize:
         if (m.dataset_root / entry.id).is_dir():
             continue

@@ -25,7 +25,10 @@ def _register() -> None:
 def main() -> None:
     _register()
     try:
-        app(standalone_mode=False)
+        # with standalone_mode=False click returns a typer.Exit's code instead of exiting
+        rc = app(standalone_mode=False)
+        if isinstance(rc, int) and rc != 0:
+            sys.exit(rc)
     except EndoMDError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)

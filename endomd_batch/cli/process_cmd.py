@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import typer
@@ -38,6 +39,6 @@ def process(
     console.print(table)
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
-        print(f"error: {o.id}: {o.message}", file=__import__("sys").stderr)
+        print(f"error: {o.id}: {o.message}", file=sys.stderr)
     if failed:
         raise typer.Exit(2)
