@@ -107,3 +107,8 @@ def test_cli_process_reports_failures_and_exits_2(tmp_path):
     assert len(errors) == 1 and "missing" in errors[0] and "not found" in errors[0]
     assert "Traceback" not in r.stderr
     assert (tmp_path / "out" / "good" / "frames.h5").is_file()
+
+
+def test_sequence_paths_must_stay_in_the_dataset_root(tmp_path):
+    with pytest.raises(ConfigError, match="without '..'"):
+        load_manifest(_manifest(tmp_path, {"sequences": [{"id": "a", "path": "../other"}]}))
