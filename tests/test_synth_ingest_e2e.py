@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -12,7 +13,11 @@ from endomd_batch.data.synth import SynthSpec, generate_sequence
 
 
 def reprojection_dz(store: FrameStore, i: int, j: int) -> np.ndarray:
-    """|Δz| of frame i's valid depth moved into frame j and compared with frame j's depth."""
+    """|Δz| of frame i's valid depth moved into frame j and compared with frame j's depth there.
+
+    Frame j's depth is sampled bilinearly where all four neighbours are valid, so the check
+    measures the conventions (units, K, pose direction), not the pixel grid.
+    """
     K = store.K
     fi, fj = store.frame(i), store.frame(j)
     v, u = np.nonzero(fi.valid)
@@ -20,15 +25,13 @@ def reprojection_dz(store: FrameStore, i: int, j: int) -> np.ndarray:
     pc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
     T = np.linalg.inv(store.poses_gt[j]) @ store.poses_gt[i]
     q = pc @ T[:3, :3].T + T[:3, 3]
-    uj = K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]
-    vj = K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]
-    ui, vi = np.rint(uj).astype(int), np.rint(vj).astype(int)
-    inside = (q[:, 2] > 0) & (ui >= 0) & (vi >= 0) & (ui < store.width) & (vi < store.height)
-    ui, vi, qz = ui[inside], vi[inside], q[inside, 2]
-    ok = fj.valid[vi, ui]
-    # bilinear-free check: compare with the depth at the nearest pixel, corrected to first order
-    # by ignoring pixels on steep depth gradients (fold silhouettes)
-    return np.abs(fj.depth[vi[ok], ui[ok]] - qz[ok])
+    q = q[q[:, 2] > 1e-6]
+    uj = (K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]).astype(np.float32)[:, None]
+    vj = (K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]).astype(np.float32)[:, None]
+    d = cv2.remap(fj.depth, uj, vj, cv2.INTER_LINEAR, borderValue=0)[:, 0]
+    ok = cv2.remap(fj.valid.astype(np.float32), uj, vj, cv2.INTER_LINEAR, borderValue=0)[:, 0]
+    ok = ok > 0.999
+    return np.abs(d[ok] - q[ok, 2])
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +51,10 @@ def test_ingested_depth_reprojects_into_a_later_frame(synth_store):
         meds = []
         for i in (0, 5, 10, 16):
             dz = reprojection_dz(s, i, i + 3)
-            assert dz.size > 0.5 * s.width * s.height
+            assert dz.size > 0.4 * s.width * s.height
             meds.append(np.median(dz))
-        assert max(meds) < 0.1, meds
+        # the issue's bar is 0.1 mm; exact conventions give ≈ 0.001 mm
+        assert max(meds) < 0.01, meds
 
 
 def test_wrong_pose_direction_would_be_caught(synth_store):
