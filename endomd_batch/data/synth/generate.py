@@ -1,0 +1,251 @@
+"""`generate_sequence`: one synthetic degraded colonoscopy sequence, written like real C3VDv2 data.
+
+Pipeline: flush schedule → camera step lengths → colon mesh and texture → trajectory → per frame:
+render (clean) → lens drops/debris → flush wash-out → encode. Every random choice comes from
+one `numpy.random.default_rng(spec.seed)` split into independent child streams per component,
+so switching a degradation off leaves the colon, the camera path and the other degradations
+unchanged, and the same spec always gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from endomd_batch.data.omni import C3VDV2_INTRINSICS, OmniIntrinsics, format_intrinsics
+from endomd_batch.data.synth import writer
+from endomd_batch.data.synth.colon import ColonMesh, build_colon
+from endomd_batch.data.synth.degrade import (
+    Blob,
+    apply_flush,
+    apply_lens,
+    flush_envelope,
+    plan_contamination,
+    plan_flushes,
+)
+from endomd_batch.data.synth.render import Renderer
+from endomd_batch.data.synth.spec import SynthSpec
+from endomd_batch.data.synth.texture import MucosaTexture
+from endomd_batch.data.synth.trajectory import build_trajectory, colon_span, plan_steps
+from endomd_batch.errors import InputError
+
+FPS = 29.97  # C3VD's frame rate, for the summary sheet's speed in mm/s
+MESH_COLOUR_FOOTPRINT_MM = 0.3
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    """What `generate_sequence` wrote and the sequence's key statistics."""
+
+    name: str
+    sequence_dir: Path  # OUT_ROOT/<name>
+    groundtruth_dir: Path  # OUT_ROOT/groundtruth/<name>
+    frames: int
+    width: int
+    height: int
+    flush_intervals: tuple[tuple[int, int], ...]  # [start, stop) frame ranges
+    speed_median_mm: float  # camera centre mm/frame
+    speed_max_mm: float
+    path_length_mm: float
+    seconds: float  # wall time of the whole call
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+
+def camera_for(spec: SynthSpec) -> OmniIntrinsics:
+    """The C3VDv2 omni camera scaled to the spec's size (InputError unless 1350:1080)."""
+    w, h = spec.width, spec.height
+    if abs(w / h - 1350 / 1080) > 2e-3 * 1.25:
+        near = round(w * 1080 / 1350)
+        raise InputError(
+            f"synthetic sequences use the C3VDv2 camera (1350×1080, aspect 1.25): {w}×{h} does "
+            f"not keep that aspect; try {w}×{near}"
+        )
+    return C3VDV2_INTRINSICS.scaled(w, h)
+
+
+@dataclass
+class _Scene:
+    colon: ColonMesh
+    texture: MucosaTexture
+    poses: np.ndarray
+    flushes: list[tuple[int, int]]
+    blobs: list[Blob]
+
+
+def build_scene(spec: SynthSpec) -> _Scene:
+    """Everything but the pixels: colon, texture, poses (as written to pose.txt), lens plan."""
+    root = np.random.default_rng(spec.seed)
+    (r_flush, r_steps, r_colon, r_tex, r_traj, r_drops, r_debris, _r_noise, _r_fx) = root.spawn(9)
+    flushes = plan_flushes(r_flush, spec.frames, spec.flush_count, spec.flush_frames)
+    steps = plan_steps(r_steps, spec.frames, spec.speed_median_mm, spec.speed_max_mm, flushes,
+                       spec.flush_travel_mm)
+    ell0, ell1 = colon_span(steps)
+    colon = build_colon(r_colon, ell0, ell1, spec.colon_radius_mm, spec.radius_variation,
+                        spec.fold_spacing_mm, spec.fold_depth_mm, spec.bend_radius_mm)
+    texture = MucosaTexture(r_tex, ell0, ell1, colon.circumference_mm)
+    traj = build_trajectory(r_traj, colon, steps, spec.wobble_mm, spec.wobble_deg, spec.roll_deg)
+    # render with exactly the poses readers will parse from pose.txt
+    poses = np.stack([writer.parse_pose_line(writer.pose_line(p)) for p in traj.poses])
+    aspect = spec.width / spec.height
+    blobs: list[Blob] = []
+    if spec.drops and spec.drop_count:
+        blobs += plan_contamination(r_drops, spec.frames, "drop", spec.drop_count,
+                                    spec.drop_radius, spec.drift, spec.lifetime_frames, aspect,
+                                    flushes)
+    if spec.debris and spec.debris_count:
+        blobs += plan_contamination(r_debris, spec.frames, "debris", spec.debris_count,
+                                    spec.debris_radius, spec.drift, spec.lifetime_frames, aspect,
+                                    flushes)
+    return _Scene(colon=colon, texture=texture, poses=poses, flushes=flushes, blobs=blobs)
+
+
+def _to_u8(image: np.ndarray) -> np.ndarray:
+    return np.clip(image * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
+
+
+def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> SynthResult:
+    """Write sequence `spec.name` into dataset root `out_root` (C3VDv2 layout + ground truth).
+
+    Replaces an earlier sequence of the same name; the root's camera_intrinsics.txt must match
+    (InputError otherwise). `workers` threads render and encode frames concurrently.
+    """
+    t0 = time.perf_counter()
+    out_root = Path(out_root)
+    intr = camera_for(spec)
+    intr_text = format_intrinsics(intr)
+    if out_root.exists() and not out_root.is_dir():
+        raise InputError("output root is not a folder", out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    writer.check_intrinsics(out_root, intr_text)
+
+    scene = build_scene(spec)
+    renderer = Renderer(scene.colon, scene.texture, intr, spec.specular)
+    view = renderer.view
+    envelope = flush_envelope(scene.flushes, spec.frames)
+    root = np.random.default_rng(spec.seed)
+    r_noise, r_fx = root.spawn(9)[7:9]
+    noise_rngs = r_noise.spawn(spec.frames)
+    fx_rngs = r_fx.spawn(spec.frames)
+    sigma = spec.noise_sigma / 255.0
+    occlusion = writer.png_bytes(np.zeros((spec.height, spec.width), np.uint8))
+    n_view = float(view.sum())
+
+    with writer.staging(out_root, spec.name) as (seq_dir, gt_dir):
+        writer.make_frame_dirs(seq_dir, gt_dir)
+
+        def frame(i: int) -> tuple[int, float, float]:
+            rendered = renderer.render(scene.poses[i], nthreads=1 if workers > 1 else 0)
+            img = rendered.image
+            if sigma > 0:  # uniform noise of std σ (the shape does not matter, its cost does)
+                noise = noise_rngs[i].random(img.shape, dtype=np.float32)
+                noise -= 0.5
+                img += noise * (sigma * np.sqrt(12.0, dtype=np.float32))
+            img[~view] = 0.0
+            clean = _to_u8(img)
+            depth = rendered.depth_mm
+            rgb = clean
+            drop = debris = None
+            alive = [b for b in scene.blobs if b.active(i)]
+            if alive or envelope[i] > 0:
+                deg = clean.astype(np.float32) * (1.0 / 255.0)
+                if alive:
+                    lens = apply_lens(deg, depth, alive, i, view, spec.depth_corruption)
+                    deg, depth = lens.image, lens.depth_mm
+                    drop, debris = lens.drop_mask, lens.debris_mask
+                    depth[~view] = 0.0
+                if envelope[i] > 0:
+                    deg = apply_flush(deg, float(envelope[i]), fx_rngs[i])
+                deg[~view] = 0.0
+                rgb = _to_u8(deg)
+            mask = np.zeros((spec.height, spec.width), np.uint8)
+            if drop is not None:
+                mask[drop | debris] = 255
+            paths = writer.frame_paths(seq_dir, gt_dir, i)
+            clean_png = writer.png_bytes(clean)
+            paths["rgb"].write_bytes(clean_png if rgb is clean else writer.png_bytes(rgb))
+            paths["depth"].write_bytes(writer.depth_tiff_bytes(writer.encode_depth(depth)))
+            paths["occlusion"].write_bytes(occlusion)
+            paths["transient"].write_bytes(writer.png_bytes(mask))
+            paths["clean"].write_bytes(clean_png)
+            fd = float(drop.sum()) / n_view if drop is not None else 0.0
+            fb = float(debris.sum()) / n_view if debris is not None else 0.0
+            return int(envelope[i] > 0), fd, fb
+
+        if workers > 1:
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                labels = list(pool.map(frame, range(spec.frames)))
+        else:
+            labels = [frame(i) for i in range(spec.frames)]
+
+        (seq_dir / "pose.txt").write_text(
+            "".join(writer.pose_line(p) + "\n" for p in scene.poses), encoding="utf-8")
+        lines = ["frame,flush,drop_fraction,debris_fraction"]
+        lines += [f"{i},{f},{d:.6f},{b:.6f}" for i, (f, d, b) in enumerate(labels)]
+        (gt_dir / "labels.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        (gt_dir / "spec.yaml").write_text(spec.to_yaml(), encoding="utf-8")
+        _write_mesh(gt_dir / "mesh.ply", scene.colon, scene.texture)
+
+        speeds = np.linalg.norm(np.diff(scene.poses[:, :3, 3], axis=0), axis=-1)
+        med = float(np.median(speeds)) if len(speeds) else 0.0
+        row = _summary_row(spec, med)
+        seq_final, gt_final = writer.publish(out_root, spec.name, seq_dir, gt_dir, intr_text, row)
+
+    return SynthResult(
+        name=spec.name, sequence_dir=seq_final, groundtruth_dir=gt_final, frames=spec.frames,
+        width=spec.width, height=spec.height, flush_intervals=tuple(scene.flushes),
+        speed_median_mm=med, speed_max_mm=float(speeds.max()) if len(speeds) else 0.0,
+        path_length_mm=float(speeds.sum()), seconds=time.perf_counter() - t0,
+    )
+
+
+def _write_mesh(path: Path, colon: ColonMesh, texture: MucosaTexture) -> None:
+    """The colon in the pose world frame (mm), vertex colours from the albedo (display gamma)."""
+    tc = colon.texcoords
+    cols = 512
+    rows = -(-len(tc) // cols)
+    pad = rows * cols - len(tc)
+
+    def grid(x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, np.zeros(pad)]).reshape(rows, cols).astype(np.float32)
+
+    alb = texture.albedo(grid(tc[:, 0]), grid(tc[:, 1]),
+                         np.full((rows, cols), MESH_COLOUR_FOOTPRINT_MM, np.float32))
+    rgb = alb.reshape(3, -1)[:, : len(tc)].T.astype(np.float64) ** (1.0 / 2.2)
+    ok = o3d.io.write_triangle_mesh(str(path), colon.export_mesh(rgb), write_ascii=False,
+                                    compressed=False, write_triangle_uvs=False)
+    if not ok:
+        raise InputError("cannot write the colon mesh", path)
+
+
+def _summary_row(spec: SynthSpec, speed_median_mm: float) -> dict[str, str]:
+    """A summary-sheet row. Debris/Deformation describe the colon (clean, rigid: "no"); lens
+    contamination and flushes are Tags, as in the real sheet. Camera Speed: median mm/s."""
+    flush = f"; {spec.flush_count} water-flush intervals of {spec.flush_frames} frames"
+    return {
+        "Colon": "synth",
+        "Segment": "synthetic",
+        "Phantom Number": "t0",
+        "Video Number ": "v1",
+        "Video Name": spec.name,
+        "Camera Speed": f"{speed_median_mm * FPS:.1f}",
+        "Edge Enhancement": "",
+        "Brightness": "",
+        "Debris": "no",
+        "Deformation": "no",
+        "Open End Visible": "no",
+        "Tags": "; ".join(spec.tags),
+        "Comments": f"synthetic (endomd-batch synth, seed {spec.seed})"
+                    + (flush if spec.flush_count else ""),
+        "Qualitative Score": "",
+        "Quantitative Score": "",
+        "Youtube Preview URL ID": "",
+        "Total Frames": str(spec.frames),
+    }
