@@ -1,0 +1,61 @@
+"""Pinhole camera of the renderer (OpenCV convention: +x right, +y down, +z forward).
+
+Pixel (u, v) has its centre at image coordinates (u, v), as with an OpenCV K matrix.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from endomd_batch.errors import InputError
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Image size (px) and pinhole intrinsics (px) of one view."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        if int(self.width) != self.width or int(self.height) != self.height:
+            raise InputError(f"camera size must be integers, got {self.width}x{self.height}")
+        if self.width <= 0 or self.height <= 0:
+            raise InputError(f"camera size must be positive, got {self.width}x{self.height}")
+        for name in ("fx", "fy", "cx", "cy"):
+            if not math.isfinite(getattr(self, name)):
+                raise InputError(f"camera {name} must be finite, got {getattr(self, name)}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise InputError(f"camera focal lengths must be positive, got fx={self.fx} fy={self.fy}")
+
+    @classmethod
+    def from_K(cls, K, width: int, height: int) -> Camera:
+        """Build from a 3x3 intrinsic matrix (array or tensor)."""
+        k = torch.as_tensor(K, dtype=torch.float64).reshape(3, 3)
+        return cls(int(width), int(height), float(k[0, 0]), float(k[1, 1]),
+                   float(k[0, 2]), float(k[1, 2]))
+
+    def K(self, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> torch.Tensor:
+        """The 3x3 intrinsic matrix."""
+        return torch.tensor(
+            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]],
+            dtype=dtype, device=device,
+        )
+
+    def scaled(self, factor: float) -> Camera:
+        """The camera of the image resized by `factor` (pixel centres stay at integers)."""
+        w, h = round(self.width * factor), round(self.height * factor)
+        sx, sy = w / self.width, h / self.height
+        return Camera(w, h, self.fx * sx, self.fy * sy,
+                      (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
+
+    @property
+    def focal_mean(self) -> float:
+        return 0.5 * (self.fx + self.fy)

@@ -1,0 +1,134 @@
+"""Densification from an RGB-D frame and pruning, as operations on a GaussianField.
+
+Densify (SplaTAM/EndoGSLAM style): back-project the valid-depth pixels where the current render
+does not explain the frame — static silhouette below `silhouette_max`, or rendered depth behind
+the observed depth by more than `depth_error_median_factor` x the median depth error — each into
+one Gaussian with scale = factor x stride x depth / focal. Prune: low opacity, too large, or
+non-finite.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from endomd_batch.errors import InputError
+from endomd_batch.splat.camera import Camera
+from endomd_batch.splat.field import GaussianField, add_gaussians, remove_gaussians
+from endomd_batch.splat.project import check_world_to_camera
+from endomd_batch.splat.settings import DensifySettings, PruneSettings
+
+
+def _check_frame(rgb: torch.Tensor, depth_mm: torch.Tensor, camera: Camera) -> None:
+    hw = (camera.height, camera.width)
+    if tuple(depth_mm.shape) != hw:
+        raise InputError(f"depth has shape {tuple(depth_mm.shape)}, camera is {hw}")
+    if tuple(rgb.shape) != (*hw, 3):
+        raise InputError(f"rgb has shape {tuple(rgb.shape)}, expected {(*hw, 3)}")
+
+
+def densify_mask(depth_mm: torch.Tensor, settings: DensifySettings,
+                 rendered_alpha: torch.Tensor | None = None,
+                 rendered_depth: torch.Tensor | None = None) -> torch.Tensor:
+    """(H, W) bool: pixels that get a new Gaussian (all valid pixels when nothing is rendered)."""
+    depth = depth_mm.detach()
+    valid = torch.isfinite(depth) & (depth > settings.min_depth_mm) & (depth < settings.max_depth_mm)
+    s = settings.pixel_stride_px
+    if s > 1:
+        grid = torch.zeros_like(valid)
+        grid[::s, ::s] = True
+        valid &= grid
+    if rendered_alpha is None:
+        return valid
+    if rendered_depth is None:
+        raise InputError("densify_mask needs the rendered depth together with the rendered alpha")
+    alpha = rendered_alpha.detach()
+    rdepth = rendered_depth.detach()
+    if alpha.shape != depth.shape or rdepth.shape != depth.shape:
+        raise InputError(f"rendered alpha/depth {tuple(alpha.shape)}/{tuple(rdepth.shape)} do not "
+                         f"match the frame {tuple(depth.shape)}")
+    empty = alpha < settings.silhouette_max
+    covered = valid & ~empty
+    err = torch.where(valid, rdepth - depth, torch.zeros_like(depth))
+    if bool(covered.any()):
+        median = err[covered].abs().median()
+        thr = torch.clamp(settings.depth_error_median_factor * median, min=settings.depth_error_min_mm)
+        behind = err > thr
+    else:
+        behind = torch.zeros_like(valid)
+    return valid & (empty | behind)
+
+
+def gaussians_from_pixels(mask: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
+                          camera: Camera, world_to_camera: torch.Tensor,
+                          settings: DensifySettings, *, isotropic: bool = True
+                          ) -> dict[str, torch.Tensor]:
+    """New Gaussian parameters (world frame) back-projected from the pixels in `mask`."""
+    _check_frame(rgb, depth_mm, camera)
+    check_world_to_camera(world_to_camera)
+    dev, dt = depth_mm.device, depth_mm.dtype if depth_mm.is_floating_point() else torch.float32
+    v, u = mask.nonzero(as_tuple=True)  # row-major: deterministic
+    n = v.numel()
+    if n > settings.max_new_gaussians:
+        pick = torch.linspace(0, n - 1, settings.max_new_gaussians, device=dev).round().long()
+        v, u = v[pick], u[pick]
+        n = v.numel()
+    z = depth_mm.detach()[v, u].to(dt)
+    x = (u.to(dt) - camera.cx) / camera.fx * z
+    y = (v.to(dt) - camera.cy) / camera.fy * z
+    p_cam = torch.stack([x, y, z], dim=1)
+    w2c = world_to_camera.detach().to(device=dev, dtype=dt)
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    means = (p_cam - t) @ R  # R^T (p - t), row vectors
+    scale = settings.scale_factor * settings.pixel_stride_px * z / camera.focal_mean
+    log_s = scale.log().unsqueeze(1)
+    params = {
+        "means": means,
+        "log_scales": log_s if isotropic else log_s.expand(n, 3).contiguous(),
+        "logit_opacities": torch.full((n,), math.log(settings.initial_opacity
+                                                     / (1.0 - settings.initial_opacity)),
+                                      device=dev, dtype=dt),
+        "colors": rgb.detach()[v, u].to(dt),
+    }
+    if not isotropic:
+        q = torch.zeros(n, 4, device=dev, dtype=dt)
+        q[:, 0] = 1.0
+        params["quats"] = q
+    return params
+
+
+def densify_from_frame(field: GaussianField, rgb: torch.Tensor, depth_mm: torch.Tensor,
+                       camera: Camera, world_to_camera: torch.Tensor, settings: DensifySettings,
+                       render=None) -> int:
+    """Add Gaussians where `render` (a RenderResult/FieldRender of the static field, or None for an
+    empty map) does not explain the frame; returns how many were added."""
+    _check_frame(rgb, depth_mm, camera)
+    alpha = None if render is None else render.alpha
+    rdepth = None if render is None else render.depth
+    mask = densify_mask(depth_mm, settings, alpha, rdepth)
+    new = gaussians_from_pixels(mask, rgb.to(field.device), depth_mm.to(field.device), camera,
+                                world_to_camera, settings, isotropic=field.isotropic)
+    new = {k: v.to(dtype=field.dtype) for k, v in new.items()}
+    add_gaussians(field, new)
+    return new["means"].shape[0]
+
+
+def prune_mask(field: GaussianField, settings: PruneSettings) -> torch.Tensor:
+    """(N,) bool: Gaussians to remove — opacity below min, largest scale above max, non-finite."""
+    with torch.no_grad():
+        finite = torch.ones(len(field), dtype=torch.bool, device=field.device)
+        for p in field.params.values():
+            finite &= torch.isfinite(p).reshape(len(field), -1).all(dim=1)
+        low = field.opacities() < settings.min_opacity
+        big = field.log_scales.max(dim=1).values > math.log(settings.max_scale_mm)
+        return ~finite | low | big
+
+
+def prune(field: GaussianField, settings: PruneSettings) -> int:
+    """Remove what `prune_mask` selects (parameters and Adam moments); returns how many."""
+    mask = prune_mask(field, settings)
+    n = int(mask.sum())
+    if n:
+        remove_gaussians(field, mask)
+    return n

@@ -1,0 +1,322 @@
+"""Tile-binned, front-to-back Gaussian rasterizer in pure PyTorch (CPU and CUDA tensors).
+
+The reference backend. Semantics per pixel, Gaussians in increasing camera z:
+  alpha_i = min(alpha_max, o_i exp(-d_i^2 / 2)), skipped where alpha_i < alpha_min or
+  d_i > cutoff_sigma (d = Mahalanobis distance of the pixel centre);
+  a Gaussian is composited with weight w_i = alpha_i T_i, T_i = prod_{j<i} (1 - alpha_j), unless
+  T_i (1 - alpha_i) < transmittance_min, where the pixel stops (the CUDA renderers' early exit).
+Outputs: rgb = sum w c, depth_sum = sum w z, alpha = sum w.
+
+How it stays fast and bounded:
+  * Gaussians are sorted by depth once; (tile, Gaussian) pairs come from each Gaussian's cut
+    ellipse, and a pair is dropped when the ellipse misses every pixel centre of the tile (exact:
+    the pair could not contribute).
+  * Tiles are processed in groups of similar pair counts with padded per-tile lists; at most
+    `chunk_elements` (pixel x Gaussian) entries are live at once; long lists are split along the
+    Gaussians with the transmittance carried over, and a group stops once all its pixels have
+    terminated.
+  * The Gaussian's exponent is a quadratic form in tile-local pixel coordinates, so one matmul of
+    a fixed (pixels x 6) basis by (6 x Gaussians) coefficients evaluates it for a whole tile.
+  * A custom autograd Function recomputes the weights in backward instead of storing them, and
+    computes the compositing gradient in closed form (suffix sums), so memory stays per chunk.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from endomd_batch.splat.camera import Camera
+from endomd_batch.splat.project import Projected
+from endomd_batch.splat.settings import RenderSettings
+
+
+@dataclass
+class _Group:
+    """Tiles processed together, in chunks of `kc` list positions."""
+
+    tiles: torch.Tensor  # (B,) tile ids, by decreasing pair count
+    starts: torch.Tensor  # (B,) first pair of each tile
+    counts: torch.Tensor  # (B,) pairs of each tile
+    kc: int
+
+
+@dataclass
+class TileLayout:
+    """Pairs of (tile, Gaussian) sorted by tile then depth, and how they are processed."""
+
+    tile_size: int
+    n_tx: int
+    n_ty: int
+    n_pairs: int
+    pair_gauss: torch.Tensor  # (n_pairs,) index into the Projected arrays
+    pair_tile: torch.Tensor  # (n_pairs,) tile id = ty * n_tx + tx
+    groups: list[_Group] = field(default_factory=list)
+
+    @property
+    def n_tiles(self) -> int:
+        return self.n_tx * self.n_ty
+
+
+def _rect_min_quadratic(x0, x1, y0, y1, a, b, c):
+    """Minimum of a dx^2 + 2 b dx dy + c dy^2 (positive definite) over [x0,x1] x [y0,y1]."""
+    inside = (x0 <= 0) & (x1 >= 0) & (y0 <= 0) & (y1 >= 0)
+
+    def q(dx, dy):
+        return a * dx * dx + 2.0 * b * dx * dy + c * dy * dy
+
+    best = None
+    for X in (x0, x1):
+        dy = torch.minimum(torch.maximum(-b * X / c, y0), y1)
+        v = q(X, dy)
+        best = v if best is None else torch.minimum(best, v)
+    for Y in (y0, y1):
+        dx = torch.minimum(torch.maximum(-b * Y / a, x0), x1)
+        best = torch.minimum(best, q(dx, Y))
+    return torch.where(inside, torch.zeros_like(best), best)
+
+
+@torch.no_grad()
+def bin_tiles(proj: Projected, camera: Camera, settings: RenderSettings) -> TileLayout:
+    """Sort Gaussians by depth and list, per tile, the Gaussians whose cut ellipse reaches it."""
+    ts = settings.tile_size_px
+    W, H = camera.width, camera.height
+    n_tx, n_ty = -(-W // ts), -(-H // ts)
+    dev = proj.means2d.device
+    m = proj.depths.shape[0]
+    order = torch.sort(proj.depths.detach(), stable=True).indices
+    mx, my = proj.means2d.detach()[order].unbind(-1)
+    hx, hy = proj.extent_px[order].unbind(-1)
+    tx0 = ((mx - hx).clamp(0, W - 1) / ts).floor().long()
+    tx1 = ((mx + hx).clamp(0, W - 1) / ts).floor().long()
+    ty0 = ((my - hy).clamp(0, H - 1) / ts).floor().long()
+    ty1 = ((my + hy).clamp(0, H - 1) / ts).floor().long()
+    nx = tx1 - tx0 + 1
+    n = nx * (ty1 - ty0 + 1)
+    rank = torch.repeat_interleave(torch.arange(m, device=dev), n)
+    first = torch.cumsum(n, 0) - n
+    off = torch.arange(rank.numel(), device=dev) - first[rank]
+    nxr = nx[rank]
+    ptx = tx0[rank] + off % nxr
+    pty = ty0[rank] + torch.div(off, nxr, rounding_mode="floor")
+
+    # Exact cull: drop a pair when the ellipse misses all pixel centres of the tile.
+    a, b, c = proj.conics.detach()[order][rank].unbind(-1)
+    mxr, myr = mx[rank], my[rank]
+    x0 = (ptx * ts).to(mx.dtype) - mxr
+    x1 = torch.clamp(ptx * ts + (ts - 1), max=W - 1).to(mx.dtype) - mxr
+    y0 = (pty * ts).to(mx.dtype) - myr
+    y1 = torch.clamp(pty * ts + (ts - 1), max=H - 1).to(mx.dtype) - myr
+    qmin = _rect_min_quadratic(x0, x1, y0, y1, a, b, c)
+    hit = qmin <= proj.level[order][rank]
+    rank, tile = rank[hit], (pty * n_tx + ptx)[hit].int()
+    # pairs were generated in depth order, so a stable sort by tile keeps depth order per tile
+    tile, perm = torch.sort(tile, stable=True)
+    pair_gauss = order[rank[perm]]
+    layout = TileLayout(ts, n_tx, n_ty, int(tile.numel()), pair_gauss, tile)
+    _plan_groups(layout, settings.chunk_elements, settings.chunk_gaussians)
+    return layout
+
+
+def _plan_groups(layout: TileLayout, chunk_elements: int, chunk_gaussians: int) -> None:
+    """Group tiles of similar list length so a chunk (B tiles x P px x kc pairs) fits the budget."""
+    P = layout.tile_size * layout.tile_size
+    counts = torch.bincount(layout.pair_tile, minlength=layout.n_tiles)
+    starts = torch.cumsum(counts, 0) - counts
+    nz = counts.nonzero().squeeze(1)
+    srt = torch.sort(counts[nz], descending=True, stable=True)
+    tiles = nz[srt.indices]
+    cnt = srt.values.tolist()
+    i = 0
+    while i < len(cnt):
+        kc = max(1, min(cnt[i], chunk_gaussians, chunk_elements // P))
+        b = max(1, min(chunk_elements // (P * kc), len(cnt) - i))
+        tb = tiles[i:i + b]
+        layout.groups.append(_Group(tb, starts[tb], counts[tb], kc))
+        i += b
+
+
+def _pixel_basis(ts: int, dtype, device) -> torch.Tensor:
+    """(ts*ts, 6) [1, x, y, x^2, xy, y^2] of the tile's pixel centres relative to its centre."""
+    r = torch.arange(ts, dtype=dtype, device=device) - 0.5 * (ts - 1)
+    y, x = torch.meshgrid(r, r, indexing="ij")
+    x, y = x.reshape(-1), y.reshape(-1)
+    return torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y], dim=-1)
+
+
+def _pad(t: torch.Tensor, fill: float) -> torch.Tensor:
+    return torch.cat([t, t.new_full((1, *t.shape[1:]), fill)])
+
+
+def _chunk_forward(basis, coef_b, scale_b, t0, amax, tmin):
+    """alpha, 1 - alpha, thresholded T_incl and weights (B,P,K) of one chunk.
+
+    coef_b (B,6,K): the exponent minus the per-pair threshold, so `ps > 0` marks pixels where the
+    Gaussian counts; scale_b (B,1,K) = exp(threshold). t0 (B,P): transmittance carried in.
+    """
+    ps = torch.matmul(basis, coef_b)
+    # exp of far-negative numbers takes a slow path: clamp first, then zero where ps <= 0
+    e = ps.clamp_min_(-30.0).exp_()
+    alpha_raw = F.threshold(e, 1.0, 0.0, inplace=True).mul_(scale_b)
+    alpha = alpha_raw.clamp_max(amax)
+    om = torch.rsub(alpha, 1.0)
+    t_incl = torch.cumprod(om, -1)
+    if t0 is not None:
+        t_incl.mul_(t0.unsqueeze(-1))
+    F.threshold(t_incl, tmin, 0.0, inplace=True)  # early termination: T stays 0 afterwards
+    w = torch.div(t_incl, om).mul_(alpha)  # alpha * T_excl
+    return alpha_raw, alpha, om, t_incl, w
+
+
+def _gather(idx, coef_p, scale_p, feat_p):
+    """Per-chunk (B,6,K) coefficients, (B,1,K) scales and (B,K,5) features of the pairs idx."""
+    b, k = idx.shape
+    flat = idx.reshape(-1)
+    return (coef_p.index_select(0, flat).view(b, k, 6).transpose(1, 2),
+            scale_p.index_select(0, flat).view(b, 1, k),
+            feat_p.index_select(0, flat).view(b, k, 5))
+
+
+@dataclass
+class _Record:
+    """One processed chunk, as backward needs it."""
+
+    tiles: torch.Tensor  # (B,) tile ids
+    idx: torch.Tensor  # (B, kc) pair indices (n_pairs = padding)
+    t0: torch.Tensor | None  # (B, P) transmittance carried in (None: 1)
+
+
+class _TileComposite(torch.autograd.Function):
+    """(pair coefficients, pair features) -> per-tile [rgb, z, 1]-weighted sums (n_tiles, P, 5).
+
+    Each group of tiles walks its depth-sorted lists chunk by chunk, carrying the transmittance;
+    tiles whose pixels have all terminated (or whose lists are done) leave the group.
+    """
+
+    @staticmethod
+    def forward(ctx, coef, feat, scale, layout: TileLayout, consts):
+        amax, tmin = consts
+        ts = layout.tile_size
+        P = ts * ts
+        dev = coef.device
+        basis = _pixel_basis(ts, coef.dtype, dev)
+        coef_p = _pad(coef, 0.0)
+        coef_p[-1, 0] = -1.0e4  # padding: never counts
+        feat_p = _pad(torch.cat([feat, feat.new_ones(feat.shape[0], 1)], dim=1), 0.0)
+        scale_p = _pad(scale, 0.0)
+        out = coef.new_zeros(layout.n_tiles, P, 5)
+        records: list[_Record] = []
+        for g in layout.groups:
+            tiles, starts, counts, kc = g.tiles, g.starts, g.counts, g.kc
+            k0, t = 0, None
+            k_max = int(counts[0])
+            while True:
+                k = min(kc, k_max - k0)
+                ar = torch.arange(k0, k0 + k, device=dev)
+                idx = torch.where(ar < counts.unsqueeze(1), starts.unsqueeze(1) + ar, layout.n_pairs)
+                cb, sb, fb = _gather(idx, coef_p, scale_p, feat_p)
+                _, _, _, t_incl, w = _chunk_forward(basis, cb, sb, t, amax, tmin)
+                out.index_add_(0, tiles, torch.bmm(w, fb))
+                records.append(_Record(tiles, idx, t))
+                k0 += k
+                if k0 >= k_max:
+                    break
+                t = t_incl[..., -1]
+                alive = t.any(dim=1) & (counts > k0)
+                if not bool(alive.all()):
+                    sel = alive.nonzero().squeeze(1)
+                    if sel.numel() == 0:
+                        break  # every pixel of these tiles has terminated
+                    tiles, starts, counts, t = tiles[sel], starts[sel], counts[sel], t[sel]
+                    k_max = int(counts[0])
+                t = t.contiguous()
+        ctx.save_for_backward(coef_p, feat_p, scale_p)
+        ctx.layout = layout
+        ctx.consts = consts
+        ctx.records = records
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        coef_p, feat_p, scale_p = ctx.saved_tensors
+        amax, tmin = ctx.consts
+        layout = ctx.layout
+        P = layout.tile_size * layout.tile_size
+        basis = _pixel_basis(layout.tile_size, coef_p.dtype, coef_p.device)
+        basis_t = basis.T.contiguous()
+        grad_out = grad_out.contiguous()
+        # per pixel of each tile: sum of w * v over the chunks after the current one
+        suffix_after = grad_out.new_zeros(layout.n_tiles, P)
+        idxs, g_coefs, g_feats = [], [], []
+        for rec in reversed(ctx.records):
+            idx = rec.idx
+            g5 = grad_out.index_select(0, rec.tiles)  # (B, P, 5)
+            cb, sb, f = _gather(idx, coef_p, scale_p, feat_p)
+            alpha_raw, alpha, om, t_incl, w = _chunk_forward(basis, cb, sb, rec.t0, amax, tmin)
+            # -alpha_raw where alpha was not clamped, else 0 (no gradient through the clamp)
+            neg_ac = F.threshold(alpha_raw.neg_(), -amax, 0.0, inplace=True)
+            v = torch.bmm(g5, f.transpose(1, 2))  # dL/dw per (pixel, Gaussian)
+            cwv = torch.mul(w, v).cumsum_(-1)
+            total = cwv[..., -1:] + suffix_after.index_select(0, rec.tiles).unsqueeze(-1)
+            suffix = torch.sub(total, cwv)  # sum over later Gaussians of w v
+            suffix_after.index_copy_(0, rec.tiles, total.squeeze(-1))
+            # dL/dalpha = (T_incl v - suffix) / (1 - alpha); dalpha/dexponent = alpha_raw
+            gp = suffix.sub_(t_incl.mul_(v)).mul_(neg_ac).div_(om)
+            idxs.append(idx.reshape(-1))
+            g_coefs.append(torch.matmul(basis_t, gp).transpose(1, 2).reshape(-1, 6))
+            g_feats.append(torch.bmm(w.transpose(1, 2), g5).reshape(-1, 5))
+        g_coef = torch.zeros_like(coef_p)
+        g_feat = torch.zeros_like(feat_p)
+        if idxs:
+            idx = torch.cat(idxs)
+            # each real pair occurs once; the padding row collects junk and is dropped
+            g_coef.index_copy_(0, idx, torch.cat(g_coefs))
+            g_feat.index_copy_(0, idx, torch.cat(g_feats))
+        return g_coef[:-1], g_feat[:-1, :4], None, None, None
+
+
+def rasterize_torch(proj: Projected, camera: Camera, settings: RenderSettings,
+                    layout: TileLayout | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rasterize projected Gaussians: rgb (H,W,3), depth_sum = sum w z (H,W), alpha (H,W)."""
+    H, W = camera.height, camera.width
+    ref = proj.means2d
+    if proj.depths.shape[0] == 0:
+        zero = (proj.means2d.sum() + proj.colors.sum() + proj.depths.sum()) * 0.0
+        img = ref.new_zeros(H, W, 5) + zero
+        return img[..., :3], img[..., 3], img[..., 4]
+    if layout is None:
+        layout = bin_tiles(proj, camera, settings)
+    ts = layout.tile_size
+    g = layout.pair_gauss
+    pack = torch.cat([proj.means2d, proj.conics, proj.log_opacities.unsqueeze(1), proj.colors,
+                      proj.depths.unsqueeze(1)], dim=1)
+    pf = pack[g]
+    tile = layout.pair_tile
+    half = 0.5 * (ts - 1)
+    cx = (tile % layout.n_tx).to(pf.dtype) * ts + half
+    cy = torch.div(tile, layout.n_tx, rounding_mode="floor").to(pf.dtype) * ts + half
+    mlx = pf[:, 0] - cx
+    mly = pf[:, 1] - cy
+    a, b, c, logo = pf[:, 2], pf[:, 3], pf[:, 4], pf[:, 5]
+    amx = a * mlx
+    cmy = c * mly
+    bmx = b * mlx
+    bmy = b * mly
+    coef = torch.stack(
+        [logo - 0.5 * (amx * mlx + 2.0 * bmx * mly + cmy * mly),
+         amx + bmy, cmy + bmx, -0.5 * a, -b, -0.5 * c],
+        dim=1,
+    )
+    # shift the exponent by the per-pair threshold log(o) - level/2 (alpha_min and cutoff_sigma)
+    thr = logo.detach() - 0.5 * proj.level[g]
+    coef = coef - torch.nn.functional.pad(thr.unsqueeze(1), (0, 5))
+    consts = (settings.alpha_max, settings.transmittance_min)
+    out = _TileComposite.apply(coef, pf[:, 6:10], thr.exp(), layout, consts)
+    img = (out.view(layout.n_ty, layout.n_tx, ts, ts, 5).permute(0, 2, 1, 3, 4)
+           .reshape(layout.n_ty * ts, layout.n_tx * ts, 5)[:H, :W])
+    return img[..., :3], img[..., 3], img[..., 4]

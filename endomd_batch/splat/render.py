@@ -1,0 +1,127 @@
+"""The rendering API: one or two Gaussian fields -> rgb, expected depth, silhouette.
+
+Two fields (static, transient) are rendered separately and composited as the paper's Eq. 6:
+    I = I^t + (1 - alpha^t) * I^s,
+with the static field's depth and alpha reported separately for the mapping loss (Eq. 8).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from endomd_batch.errors import ConfigError, InputError
+from endomd_batch.splat.camera import Camera
+from endomd_batch.splat.project import check_world_to_camera, project
+from endomd_batch.splat.settings import RenderSettings
+
+
+@dataclass
+class FieldRender:
+    """One field's render (premultiplied: rgb = sum w c, no background)."""
+
+    rgb: torch.Tensor  # (H, W, 3)
+    depth: torch.Tensor  # (H, W) expected z = depth_sum / alpha (0 where alpha <= depth_alpha_min), mm
+    depth_sum: torch.Tensor  # (H, W) sum w z, mm
+    alpha: torch.Tensor  # (H, W) silhouette = sum w
+    visible: torch.Tensor  # (N,) bool, no grad: Gaussians that reached the image
+
+
+@dataclass
+class RenderResult:
+    """What the mapper's loss needs: composite rgb, static depth and alpha, transient alpha."""
+
+    rgb: torch.Tensor  # (H, W, 3): Eq. 6 composite (or the single field over the background)
+    depth: torch.Tensor  # (H, W) static field's expected z, mm
+    alpha: torch.Tensor  # (H, W) static silhouette alpha^s
+    static_rgb: torch.Tensor  # (H, W, 3) I^s: the static field over the background
+    static: FieldRender
+    transient: FieldRender | None = None
+
+    @property
+    def transient_alpha(self) -> torch.Tensor | None:
+        """(H, W) alpha^t, or None with one field."""
+        return None if self.transient is None else self.transient.alpha
+
+
+def resolve_backend(settings: RenderSettings, device: torch.device) -> str:
+    """'torch' or 'gsplat' for this device (`auto`: gsplat on CUDA when installed)."""
+    if settings.backend == "torch":
+        return "torch"
+    if settings.backend == "gsplat":
+        if device.type != "cuda":
+            raise ConfigError(f"render.backend 'gsplat' needs a CUDA device, got {device}")
+        from endomd_batch.splat.raster_gsplat import gsplat_available
+
+        if not gsplat_available():
+            raise ConfigError("render.backend 'gsplat' needs the optional gsplat package "
+                              "(pip install 'endomd-batch[gpu]')")
+        return "gsplat"
+    if device.type == "cuda":
+        from endomd_batch.splat.raster_gsplat import gsplat_available
+
+        if gsplat_available():
+            return "gsplat"
+    return "torch"
+
+
+def render_field(gaussians, camera: Camera, world_to_camera: torch.Tensor,
+                 settings: RenderSettings | None = None) -> FieldRender:
+    """Render one field (a GaussianField or a Gaussians snapshot); no background."""
+    settings = settings if settings is not None else RenderSettings()
+    means = gaussians.means
+    if means.ndim != 2 or means.shape[1] != 3:
+        raise InputError(f"means must have shape (N, 3), got {tuple(means.shape)}")
+    check_world_to_camera(world_to_camera)
+    backend = resolve_backend(settings, means.device)
+    if backend == "gsplat":
+        from endomd_batch.splat.raster_gsplat import render_gsplat
+
+        rgb, depth_sum, alpha, visible = render_gsplat(gaussians, camera, world_to_camera, settings)
+    else:
+        from endomd_batch.splat.raster_torch import rasterize_torch
+
+        proj = project(gaussians, camera, world_to_camera, settings)
+        rgb, depth_sum, alpha = rasterize_torch(proj, camera, settings)
+        visible = proj.visible_mask()
+    thr = settings.depth_alpha_min
+    depth = torch.where(alpha > thr, depth_sum / alpha.clamp_min(thr), torch.zeros_like(alpha))
+    return FieldRender(rgb=rgb, depth=depth, depth_sum=depth_sum, alpha=alpha, visible=visible)
+
+
+def render(fields, camera: Camera, world_to_camera: torch.Tensor | Sequence[torch.Tensor],
+           settings: RenderSettings | None = None) -> RenderResult:
+    """Render a static field, or (static, transient) composited per Eq. 6.
+
+    `fields`: one field, or a sequence of one or two (static first). `world_to_camera`: a 4x4
+    tensor shared by the fields, or one per field (e.g. a camera-attached transient field with the
+    identity). The background colour of the settings goes behind the static field only.
+    """
+    settings = settings if settings is not None else RenderSettings()
+    if isinstance(fields, Sequence) and not hasattr(fields, "means"):
+        fields = list(fields)
+    else:
+        fields = [fields]
+    if not 1 <= len(fields) <= 2:
+        raise InputError(f"render takes one or two fields (static, transient), got {len(fields)}")
+    if torch.is_tensor(world_to_camera):
+        poses = [world_to_camera] * len(fields)
+    else:
+        poses = list(world_to_camera)
+        if len(poses) != len(fields):
+            raise InputError(f"got {len(poses)} poses for {len(fields)} fields")
+
+    static = render_field(fields[0], camera, poses[0], settings)
+    rgb_s = static.rgb
+    if any(settings.background_rgb):
+        bg = torch.tensor(settings.background_rgb, dtype=rgb_s.dtype, device=rgb_s.device)
+        rgb_s = rgb_s + (1.0 - static.alpha).unsqueeze(-1) * bg
+    if len(fields) == 1:
+        return RenderResult(rgb=rgb_s, depth=static.depth, alpha=static.alpha, static_rgb=rgb_s,
+                            static=static)
+    transient = render_field(fields[1], camera, poses[1], settings)
+    rgb = transient.rgb + (1.0 - transient.alpha).unsqueeze(-1) * rgb_s  # Eq. 6
+    return RenderResult(rgb=rgb, depth=static.depth, alpha=static.alpha, static_rgb=rgb_s,
+                        static=static, transient=transient)
