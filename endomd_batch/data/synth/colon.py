@@ -14,8 +14,8 @@ import open3d as o3d
 
 from endomd_batch.data.synth.noise import SmoothNoise1D
 
-RING_SPACING_MM = 0.4  # resolves folds of ≥ 1.2 mm half-width
-N_ANGLES = 192
+RING_SPACING_MM = 0.5  # resolves folds of ≥ 1.3 mm half-width
+N_ANGLES = 160
 FOLD_HALF_WIDTH_MM = (1.3, 2.2)
 FOLD_TILT_MM = 2.0
 CROSS_SECTION_TRIANGULARITY = 0.06  # the taeniae make the lumen slightly triangular

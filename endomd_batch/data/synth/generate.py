@@ -142,7 +142,8 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
         writer.make_frame_dirs(seq_dir, gt_dir)
 
         def frame(i: int) -> tuple[int, float, float]:
-            rendered = renderer.render(scene.poses[i], nthreads=1 if workers > 1 else 0)
+            # the ray caster holds the GIL but runs on all cores itself
+            rendered = renderer.render(scene.poses[i])
             img = rendered.image
             if sigma > 0:  # uniform noise of std σ (the shape does not matter, its cost does)
                 noise = noise_rngs[i].random(img.shape, dtype=np.float32)
@@ -179,19 +180,23 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
             fb = float(debris.sum()) / n_view if debris is not None else 0.0
             return int(envelope[i] > 0), fd, fb
 
-        if workers > 1:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
+        gt_files = [
+            (seq_dir / "pose.txt", "".join(writer.pose_line(p) + "\n" for p in scene.poses)),
+            (gt_dir / "spec.yaml", spec.to_yaml()),
+        ]
+        for path, text in gt_files:
+            path.write_text(text, encoding="utf-8")
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            # the mesh is independent of the frames: write it while they render
+            mesh_job = pool.submit(_write_mesh, gt_dir / "mesh.ply", scene.colon, scene.texture)
+            if workers > 1:
                 labels = list(pool.map(frame, range(spec.frames)))
-        else:
-            labels = [frame(i) for i in range(spec.frames)]
-
-        (seq_dir / "pose.txt").write_text(
-            "".join(writer.pose_line(p) + "\n" for p in scene.poses), encoding="utf-8")
+            else:
+                labels = [frame(i) for i in range(spec.frames)]
+            mesh_job.result()
         lines = ["frame,flush,drop_fraction,debris_fraction"]
         lines += [f"{i},{f},{d:.6f},{b:.6f}" for i, (f, d, b) in enumerate(labels)]
         (gt_dir / "labels.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
-        (gt_dir / "spec.yaml").write_text(spec.to_yaml(), encoding="utf-8")
-        _write_mesh(gt_dir / "mesh.ply", scene.colon, scene.texture)
 
         speeds = np.linalg.norm(np.diff(scene.poses[:, :3, 3], axis=0), axis=-1)
         med = float(np.median(speeds)) if len(speeds) else 0.0
