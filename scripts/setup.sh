@@ -17,7 +17,7 @@ want=$(sha256sum pyproject.toml | cut -c1-16)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VPY" -c "import endomd_batch, torch" 2>/dev/null; then
   exit 0
 fi
-"$VPY" -m pip install --quiet --upgrade pip setuptools wheel
+"$VPY" -m pip install --quiet --upgrade pip setuptools wheel >/dev/null 2>&1 || true
 if ! "$VPY" -c "import torch" 2>/dev/null; then
   if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then
     echo "setup: NVIDIA GPU found; installing torch ${ENDOMD_TORCH_SPEC:-torch==2.13.0} (CUDA build)" >&2
@@ -31,5 +31,10 @@ if ! "$VPY" -c "import torch" 2>/dev/null; then
     fi
   fi
 fi
-"$VPY" -m pip install --quiet -e ".[dev]"
+log=.venv/install.log
+if ! "$VPY" -m pip install -e ".[dev]" >"$log" 2>&1; then
+  tail -n 40 "$log" >&2
+  echo "setup: installing endomd-batch failed (full log: $log)" >&2
+  exit 1
+fi
 echo "$want" > "$stamp"

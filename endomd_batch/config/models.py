@@ -10,6 +10,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from endomd_batch.splat.settings import (
+    DensifySettings,
+    FieldSettings,
+    PruneSettings,
+    RenderSettings,
+)
+
 
 class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
@@ -62,11 +69,55 @@ class IngestSettings(Section):
         return self
 
 
+class MatchingSettings(Section):
+    """The built-in weight-free matcher (DIS optical flow + forward–backward check)."""
+
+    matcher: str = Field(
+        "dis", description="Matcher name: 'dis' (built in, no weights) or a registered plug-in."
+    )
+    dis_preset: Literal["ultrafast", "fast", "medium"] = Field(
+        "medium", description="OpenCV DIS optical-flow preset."
+    )
+    grid_step_px: int = Field(2, ge=1, le=64, description="Correspondences sampled every N px.")
+    fb_max_px: float = Field(
+        1.0, gt=0.0, description="Forward–backward flow disagreement above this rejects a match."
+    )
+    fb_sigma_px: float = Field(
+        0.5, gt=0.0, description="Base confidence w_i = exp(−(fb/σ)²) of a kept match."
+    )
+    clahe_clip: float = Field(2.0, gt=0.0, description="CLAHE clip limit of the matching image.")
+
+
 class TrackingSettings(Section):
-    """Transient-aware tracking (Eq. 1–2)."""
+    """Transient-aware tracking (Eq. 1–2) and the keyframe policy."""
 
     transient_gamma: float = Field(
         2.0, ge=0.0, le=16.0, description="γ in m(u) = max(1 − α^t_{t−1}(u), 0)^γ (Eq. 1)."
+    )
+    huber_mm: float = Field(
+        0.5, gt=0.0, description="Huber scale of the robust reweighting of 3-D residuals."
+    )
+    robust_iterations: int = Field(
+        5, ge=0, le=100, description="Reweighting rounds of the Procrustes solve."
+    )
+    inlier_mm: float = Field(
+        0.3, gt=0.0,
+        description="A pair is consistent with the solved pose when its 3-D residual is below "
+        "max(inlier_mm, inlier_depth_fraction · depth); ρ_t counts these.",
+    )
+    inlier_depth_fraction: float = Field(
+        0.01, ge=0.0, le=1.0, description="Depth-relative part of the inlier threshold."
+    )
+    keyframe_min_rho: float = Field(
+        0.5, ge=0.0, le=1.0,
+        description="A tracked frame whose ρ against its keyframe falls below this becomes the "
+        "next keyframe (overlap is running out).",
+    )
+    keyframe_max_translation_mm: float = Field(
+        2.0, gt=0.0, description="…or once it is this far from its keyframe."
+    )
+    keyframe_max_rotation_deg: float = Field(
+        10.0, gt=0.0, description="…or once it has turned this much from its keyframe."
     )
 
 
@@ -82,11 +133,33 @@ class GateSettings(Section):
 
 
 class MemorySettings(Section):
-    """Keyframe memory and relocalization (Eq. 4)."""
+    """Keyframe memory, relocalization (Eq. 4) and recovery after long blind intervals."""
 
     enabled: bool = Field(True, description="Off = the paper's baseline row (no gate, no reloc).")
     candidates: int = Field(
         10, ge=1, le=1000, description="|C_t|: keyframes retrieved per relocalization attempt."
+    )
+    bank_size: int = Field(
+        256, ge=2, le=100_000,
+        description="Most keyframes kept. When full, the keyframe most similar to another one "
+        "(by global descriptor) is evicted, sparing the newest `protect_recent`.",
+    )
+    protect_recent: int = Field(
+        8, ge=1, description="The newest keyframes are never evicted (tracking needs them)."
+    )
+    reanchor_frames: int = Field(
+        3, ge=1, le=100,
+        description="While lost, this many consecutive frames that track reliably against each "
+        "other (but match no keyframe) re-anchor the map at the motion-prior pose.",
+    )
+    motion_prior_frames: int = Field(
+        5, ge=1, le=100,
+        description="Constant-velocity motion prior while lost: the mean velocity of the last "
+        "this many reliably tracked frames.",
+    )
+    motion_prior_max_frames: int = Field(
+        200, ge=0,
+        description="The motion prior is extrapolated at most this many frames, then held.",
     )
 
 
@@ -120,11 +193,16 @@ class EndoMDConfig(Section):
         "auto", description="Torch device: auto (cuda if available), cpu, cuda or cuda:N."
     )
     ingest: IngestSettings = Field(default_factory=IngestSettings)
+    matching: MatchingSettings = Field(default_factory=MatchingSettings)
     tracking: TrackingSettings = Field(default_factory=TrackingSettings)
     gate: GateSettings = Field(default_factory=GateSettings)
     memory: MemorySettings = Field(default_factory=MemorySettings)
     mapping: MappingSettings = Field(default_factory=MappingSettings)
     decomposition: DecompositionSettings = Field(default_factory=DecompositionSettings)
+    render: RenderSettings = Field(default_factory=RenderSettings)
+    field: FieldSettings = Field(default_factory=FieldSettings)
+    densify: DensifySettings = Field(default_factory=DensifySettings)
+    prune: PruneSettings = Field(default_factory=PruneSettings)
 
     @model_validator(mode="after")
     def _device_name(self) -> EndoMDConfig:
