@@ -15,6 +15,7 @@ import tifffile
 from endomd_batch.data.omni import format_intrinsics, project, read_intrinsics, unproject
 from endomd_batch.data.synth import SynthSpec, camera_for, generate_sequence
 from endomd_batch.data.synth import generate as gen
+from endomd_batch.data.synth.render import view_mask
 from endomd_batch.data.synth.writer import SUMMARY_COLUMNS
 from endomd_batch.errors import InputError
 
@@ -184,14 +185,14 @@ def test_pose_is_column_major_camera_to_world_looking_along_travel(severe):
 def test_corner_mask_is_black_with_zero_depth(severe):
     root, _, _ = severe
     seq = root / "severe"
-    rgb = _rgb(seq / "rgb" / "0001.png")
-    depth = _grey(seq / "depth" / "0001_depth.tiff")
-    corners = np.zeros(depth.shape, bool)
-    h, w = depth.shape
-    for sl in (np.s_[:4, :4], np.s_[:4, -4:], np.s_[-4:, :4], np.s_[-4:, -4:]):
-        corners[sl] = True
-    assert (depth[corners] == 0).all() and (rgb[corners] == 0).all()
-    assert 0.06 < np.mean(rgb.max(axis=2) == 0) < 0.09
+    view = view_mask(160, 128)
+    assert 0.06 < np.mean(~view) < 0.08
+    assert not view[0, 0] and not view[-1, -1] and view[64, 0] and view[0, 80]  # octagon
+    for i in (1, 20):
+        assert not _rgb(seq / "rgb" / f"{i:04d}.png")[~view].any()
+        assert not _grey(seq / "depth" / f"{i:04d}_depth.tiff")[~view].any()
+        assert not _rgb(root / "groundtruth" / "severe" / "clean" / f"{i:04d}.png")[~view].any()
+    assert np.mean(_grey(seq / "depth" / "0001_depth.tiff")[view] > 0) > 0.95
 
 
 def test_speed_statistics_are_c3vd_like():
@@ -322,6 +323,13 @@ def test_root_holds_one_camera(tmp_path):
         generate_sequence(tmp_path, _spec(name="b", frames=20, flush_count=0, width=160,
                                           height=128))
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_a_real_sequence_is_never_replaced(tmp_path):
+    (tmp_path / "c1_cecum_t1_v1" / "rgb").mkdir(parents=True)
+    with pytest.raises(InputError, match="not a synthetic sequence"):
+        generate_sequence(tmp_path, _spec(name="c1_cecum_t1_v1", frames=10, flush_count=0))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c1_cecum_t1_v1"]
 
 
 def test_failure_leaves_no_partial_output(tmp_path, monkeypatch):

@@ -114,8 +114,8 @@ def _to_u8(image: np.ndarray) -> np.ndarray:
 def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> SynthResult:
     """Write sequence `spec.name` into dataset root `out_root` (C3VDv2 layout + ground truth).
 
-    Replaces an earlier sequence of the same name; the root's camera_intrinsics.txt must match
-    (InputError otherwise). `workers` threads render and encode frames concurrently.
+    Replaces an earlier synthetic sequence of the same name (never a real one); the root's
+    camera_intrinsics.txt must match (InputError otherwise). `workers` threads render and encode frames concurrently.
     """
     t0 = time.perf_counter()
     out_root = Path(out_root)
@@ -125,6 +125,7 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
         raise InputError("output root is not a folder", out_root)
     out_root.mkdir(parents=True, exist_ok=True)
     writer.check_intrinsics(out_root, intr_text)
+    writer.check_replaceable(out_root, spec.name)
 
     scene = build_scene(spec)
     renderer = Renderer(scene.colon, scene.texture, intr, spec.specular)

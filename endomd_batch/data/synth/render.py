@@ -2,7 +2,8 @@
 
 Per pixel, the ray is `omni.unproject` at the integer pixel centre, exactly the model the
 readers invert, so depth and poses agree with the camera model to float precision. The light
-sits at the camera: irradiance ∝ cos(incidence)/distance², plus a weak wet-surface highlight.
+sits at the camera: irradiance ∝ (cos(incidence) + a small ambient share)/distance², plus a weak
+wet-surface highlight.
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ from endomd_batch.data.synth.texture import MucosaTexture
 CORNER_FRACTION = 0.07  # C3VD's octagonal black corners cover ≈ 7 % of the image
 LIGHT_MM2 = 330.0  # exposure: irradiance 1 for a head-on wall at √330 ≈ 18 mm
 SPECULAR_EXPONENT = 40.0
+# light scattered back by the surrounding wall and below the surface: keeps grazing fold
+# silhouettes from going pitch black (and aliasing into dotted lines at low resolution)
+AMBIENT = 0.12
 GAMMA = 1.0 / 2.2
 BLACK_LEVEL = 0.1  # display black level: the far lumen fades to black, as in endoscopy video
 FOOTPRINT_MIN_COS = 0.25
@@ -122,7 +126,7 @@ class Renderer:
         albedo = self.texture.albedo(self._as2d(attr[0]), self._as2d(attr[1]),
                                      self._as2d(footprint)).reshape(3, -1)[:, :n]
         irr = LIGHT_MM2 * cos / (dist * dist)
-        radiance = albedo * irr
+        radiance = albedo * (irr + (LIGHT_MM2 * AMBIENT) / (dist * dist))
         if self.specular > 0:
             c2 = cos * cos
             c8 = c2 * c2

@@ -122,6 +122,20 @@ def check_intrinsics(root: Path, text: str) -> None:
                 " use the same width×height, or another output root)", path)
 
 
+def check_replaceable(root: Path, name: str) -> None:
+    """InputError unless `root/name` is absent or an earlier synthetic sequence (which has
+    `groundtruth/<name>/spec.yaml`): a real recording is never overwritten."""
+    seq = root / name
+    gt = root / GROUNDTRUTH_DIR / name
+    for path in (seq, gt):
+        if path.is_symlink() or (path.exists() and not path.is_dir()):
+            raise InputError("exists and is not a sequence folder", path)
+    if seq.exists() and not (gt / "spec.yaml").is_file():
+        raise InputError(
+            "exists and is not a synthetic sequence (no groundtruth spec.yaml): not replacing it;"
+            " choose another name or root", seq)
+
+
 @contextlib.contextmanager
 def staging(root: Path, name: str) -> Iterator[tuple[Path, Path]]:
     """A hidden staging folder in `root` with `seq/` and `gt/`; removed whatever happens."""
@@ -144,6 +158,7 @@ def publish(root: Path, name: str, seq_tmp: Path, gt_tmp: Path, intrinsics_text:
     gt_dst = root / GROUNDTRUTH_DIR / name
     with root_lock(root):
         check_intrinsics(root, intrinsics_text)
+        check_replaceable(root, name)
         if not (root / INTRINSICS_FILE).exists():
             write_text_atomic(root / INTRINSICS_FILE, intrinsics_text)
         gt_dst.parent.mkdir(parents=True, exist_ok=True)
@@ -151,8 +166,6 @@ def publish(root: Path, name: str, seq_tmp: Path, gt_tmp: Path, intrinsics_text:
         trash.mkdir()
         # ground truth first: once the sequence folder appears, everything beside it is there
         for src, dst, tag in ((gt_tmp, gt_dst, "gt"), (seq_tmp, seq_dst, "seq")):
-            if dst.is_symlink() or dst.is_file():
-                raise InputError("exists and is not a sequence folder", dst)
             if dst.exists():
                 os.rename(dst, trash / tag)
             os.rename(src, dst)
