@@ -104,6 +104,7 @@ def test_default_cut_is_three_sigma_and_alpha_min():
     (grad_side,) = torch.autograd.grad(r.alpha[2, 22], g.logit_opacities, retain_graph=True)
     assert float(grad_centre) == 0.0  # clamped: no gradient through the clamp
     assert float(grad_side) > 0.0
+    r.alpha = r.alpha.detach()
     sigma = math.sqrt((40.0 / 10.0) ** 2 + s.lowpass_px2)
     du = (torch.arange(41, dtype=F64) - 20.0).abs()
     inside = (du / sigma <= 3.0)
