@@ -157,3 +157,14 @@ def test_cli_ingest_reads_intrinsics_from_dataset_root(tmp_path):
     assert r.returncode == 0, r.stderr
     with h5py.File(tmp_path / "s.h5") as f:
         assert f["rgb"].shape == (2, 32, 40, 3)
+
+
+def test_atomic_writes_respect_the_umask(tmp_path):
+    from endomd_batch.atomic import write_text_atomic
+
+    old = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "a.txt", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
