@@ -21,6 +21,16 @@ from endomd_batch.splat import (
 
 F64 = torch.float64
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny scenes: one intra-op thread (faster, and immune to OpenMP oversubscription when the
+    machine is shared)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 
 def _frame(cam, depth=40.0):
     rgb = torch.rand(cam.height, cam.width, 3, generator=torch.Generator().manual_seed(0),
@@ -66,7 +76,6 @@ def test_densify_an_empty_map_backprojects_every_valid_pixel():
 
 
 def test_densify_only_where_the_render_does_not_explain_the_frame():
-    cam = Camera(16, 12, fx=15.0, fy=15.0, cx=7.5, cy=5.5)
     depth = torch.full((12, 16), 30.0, dtype=F64)
     alpha = torch.ones(12, 16, dtype=F64)
     rdepth = depth + torch.linspace(-0.1, 0.1, 16, dtype=F64)  # median |error| about 0.05 mm

@@ -13,6 +13,16 @@ from endomd_batch.splat.testing import colon_camera, composite_reference, random
 F64 = torch.float64
 EYE = torch.eye(4, dtype=F64)
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny scenes: one intra-op thread (faster, and immune to OpenMP oversubscription when the
+    machine is shared)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 
 def _gaussians(means, log_scale, logit, colors, dtype=F64):
     n = len(means)
@@ -214,3 +224,22 @@ def test_float32_matches_float64():
     r32 = render(g32, cam, torch.eye(4))
     torch.testing.assert_close(r32.rgb.double(), r64.rgb, atol=2e-4, rtol=0)
     torch.testing.assert_close(r32.alpha.double(), r64.alpha, atol=2e-4, rtol=0)
+
+
+def test_cached_and_recomputed_backward_agree_and_survive_retain_graph():
+    cam = colon_camera(40, 30)
+    base = random_gaussians(200, cam, dtype=F64, generator=torch.Generator().manual_seed(9))
+    grads = []
+    for cache in (0, 3000, 1 << 22):  # recompute all, some chunks cached, all cached
+        g = Gaussians(*(t.clone().requires_grad_() for t in (base.means, base.log_scales,
+                                                             base.logit_opacities, base.colors)))
+        r = render(g, cam, EYE, RenderSettings(cache_elements=cache, chunk_gaussians=4))
+        loss = (r.rgb ** 2).sum() + r.depth.sum() + r.alpha.sum()
+        first = torch.autograd.grad(loss, [g.means, g.colors], retain_graph=True)
+        second = torch.autograd.grad(loss, [g.means, g.colors])
+        for a, b in zip(first, second, strict=True):
+            assert torch.equal(a, b)
+        grads.append(first)
+    for other in grads[1:]:
+        for a, b in zip(grads[0], other, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-12, rtol=0)

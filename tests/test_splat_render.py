@@ -21,6 +21,16 @@ from endomd_batch.splat.testing import colon_camera, random_gaussians
 F64 = torch.float64
 EYE = torch.eye(4, dtype=F64)
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny scenes: one intra-op thread (faster, and immune to OpenMP oversubscription when the
+    machine is shared)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 
 def _scene(seed, n=200, cam=None):
     cam = cam or colon_camera(40, 32)

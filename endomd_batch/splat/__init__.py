@@ -14,7 +14,12 @@ from endomd_batch.splat.field import (
 )
 from endomd_batch.splat.ply import read_ply, write_ply
 from endomd_batch.splat.render import FieldRender, RenderResult, render, render_field
-from endomd_batch.splat.settings import DensifySettings, FieldSettings, PruneSettings, RenderSettings
+from endomd_batch.splat.settings import (
+    DensifySettings,
+    FieldSettings,
+    PruneSettings,
+    RenderSettings,
+)
 
 __all__ = [
     "Camera",

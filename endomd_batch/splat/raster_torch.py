@@ -23,7 +23,6 @@ How it stays fast and bounded:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -187,6 +186,7 @@ class _Record:
     tiles: torch.Tensor  # (B,) tile ids
     idx: torch.Tensor  # (B, kc) pair indices (n_pairs = padding)
     t0: torch.Tensor | None  # (B, P) transmittance carried in (None: 1)
+    cache: tuple[torch.Tensor, ...] | None = None  # (-alpha_raw unclamped, 1 - alpha, T, w, feat)
 
 
 class _TileComposite(torch.autograd.Function):
@@ -198,7 +198,9 @@ class _TileComposite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, coef, feat, scale, layout: TileLayout, consts):
-        amax, tmin = consts
+        amax, tmin, cache_left = consts
+        if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]):
+            cache_left = 0
         ts = layout.tile_size
         P = ts * ts
         dev = coef.device
@@ -218,9 +220,14 @@ class _TileComposite(torch.autograd.Function):
                 ar = torch.arange(k0, k0 + k, device=dev)
                 idx = torch.where(ar < counts.unsqueeze(1), starts.unsqueeze(1) + ar, layout.n_pairs)
                 cb, sb, fb = _gather(idx, coef_p, scale_p, feat_p)
-                _, _, _, t_incl, w = _chunk_forward(basis, cb, sb, t, amax, tmin)
+                alpha_raw, _, om, t_incl, w = _chunk_forward(basis, cb, sb, t, amax, tmin)
                 out.index_add_(0, tiles, torch.bmm(w, fb))
-                records.append(_Record(tiles, idx, t))
+                rec = _Record(tiles, idx, t)
+                if cache_left >= w.numel():
+                    cache_left -= w.numel()
+                    neg_ac = F.threshold(alpha_raw.neg_(), -amax, 0.0, inplace=True)
+                    rec.cache = (neg_ac, om, t_incl, w, fb)
+                records.append(rec)
                 k0 += k
                 if k0 >= k_max:
                     break
@@ -243,7 +250,7 @@ class _TileComposite(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         coef_p, feat_p, scale_p = ctx.saved_tensors
-        amax, tmin = ctx.consts
+        amax, tmin, _ = ctx.consts
         layout = ctx.layout
         P = layout.tile_size * layout.tile_size
         basis = _pixel_basis(layout.tile_size, coef_p.dtype, coef_p.device)
@@ -255,17 +262,20 @@ class _TileComposite(torch.autograd.Function):
         for rec in reversed(ctx.records):
             idx = rec.idx
             g5 = grad_out.index_select(0, rec.tiles)  # (B, P, 5)
-            cb, sb, f = _gather(idx, coef_p, scale_p, feat_p)
-            alpha_raw, alpha, om, t_incl, w = _chunk_forward(basis, cb, sb, rec.t0, amax, tmin)
-            # -alpha_raw where alpha was not clamped, else 0 (no gradient through the clamp)
-            neg_ac = F.threshold(alpha_raw.neg_(), -amax, 0.0, inplace=True)
+            if rec.cache is not None:
+                neg_ac, om, t_incl, w, f = rec.cache  # read-only below
+            else:
+                cb, sb, f = _gather(idx, coef_p, scale_p, feat_p)
+                alpha_raw, _, om, t_incl, w = _chunk_forward(basis, cb, sb, rec.t0, amax, tmin)
+                # -alpha_raw where alpha was not clamped, else 0 (no gradient through the clamp)
+                neg_ac = F.threshold(alpha_raw.neg_(), -amax, 0.0, inplace=True)
             v = torch.bmm(g5, f.transpose(1, 2))  # dL/dw per (pixel, Gaussian)
             cwv = torch.mul(w, v).cumsum_(-1)
             total = cwv[..., -1:] + suffix_after.index_select(0, rec.tiles).unsqueeze(-1)
             suffix = torch.sub(total, cwv)  # sum over later Gaussians of w v
             suffix_after.index_copy_(0, rec.tiles, total.squeeze(-1))
             # dL/dalpha = (T_incl v - suffix) / (1 - alpha); dalpha/dexponent = alpha_raw
-            gp = suffix.sub_(t_incl.mul_(v)).mul_(neg_ac).div_(om)
+            gp = suffix.sub_(v.mul_(t_incl)).mul_(neg_ac).div_(om)
             idxs.append(idx.reshape(-1))
             g_coefs.append(torch.matmul(basis_t, gp).transpose(1, 2).reshape(-1, 6))
             g_feats.append(torch.bmm(w.transpose(1, 2), g5).reshape(-1, 5))
@@ -315,7 +325,7 @@ def rasterize_torch(proj: Projected, camera: Camera, settings: RenderSettings,
     # shift the exponent by the per-pair threshold log(o) - level/2 (alpha_min and cutoff_sigma)
     thr = logo.detach() - 0.5 * proj.level[g]
     coef = coef - torch.nn.functional.pad(thr.unsqueeze(1), (0, 5))
-    consts = (settings.alpha_max, settings.transmittance_min)
+    consts = (settings.alpha_max, settings.transmittance_min, settings.cache_elements)
     out = _TileComposite.apply(coef, pf[:, 6:10], thr.exp(), layout, consts)
     img = (out.view(layout.n_ty, layout.n_tx, ts, ts, 5).permute(0, 2, 1, 3, 4)
            .reshape(layout.n_ty * ts, layout.n_tx * ts, 5)[:H, :W])

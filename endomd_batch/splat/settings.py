@@ -69,6 +69,12 @@ class RenderSettings(BaseModel):
         "a time and leave once all their pixels have terminated (smaller: earlier exit, more "
         "overhead).",
     )
+    cache_elements: int = Field(
+        1 << 22, ge=0,
+        description="PyTorch backend: forward keeps the weights of up to this many (pixel x "
+        "Gaussian) pairs (16 bytes each) for backward instead of recomputing them; 0 always "
+        "recomputes (least memory).",
+    )
     depth_alpha_min: float = Field(
         1.0e-6, gt=0,
         description="Expected depth = accumulated depth / alpha where alpha exceeds this, else 0.",
