@@ -108,6 +108,11 @@ class TrackingSettings(Section):
     inlier_depth_fraction: float = Field(
         0.01, ge=0.0, le=1.0, description="Depth-relative part of the inlier threshold."
     )
+    occlusion_rel_tol: float = Field(
+        0.05, gt=0.0, le=1.0,
+        description="ρ's overlap count: a current-frame point moved into the reference view counts "
+        "as visible there when its depth agrees with the reference depth within this fraction.",
+    )
     keyframe_min_rho: float = Field(
         0.5, ge=0.0, le=1.0,
         description="A tracked frame whose ρ against its keyframe falls below this becomes the "
@@ -152,6 +157,11 @@ class MemorySettings(Section):
         description="While lost, this many consecutive frames that track reliably against each "
         "other (but match no keyframe) re-anchor the map at the motion-prior pose.",
     )
+    render_min_alpha: float = Field(
+        0.8, gt=0.0, le=1.0,
+        description="Relocalization against the map: rendered pixels with static alpha above "
+        "this count as observed reference depth.",
+    )
     motion_prior_frames: int = Field(
         5, ge=1, le=100,
         description="Constant-velocity motion prior while lost: the mean velocity of the last "
@@ -171,6 +181,17 @@ class MappingSettings(Section):
     lambda_depth: float = Field(1.0, ge=0.0, description="λ_d: weight of the L1 depth loss.")
     sh_degree: int = Field(
         0, ge=0, le=0, description="Spherical-harmonics degree (the paper disables SH: 0 only)."
+    )
+    window_keyframes: int = Field(
+        8, ge=0, le=1000,
+        description="Mapping iterations alternate between the current frame and a keyframe drawn "
+        "(seeded) from the newest this many keyframes.",
+    )
+    current_frame_fraction: float = Field(
+        0.5, ge=0.0, le=1.0, description="Share of the iterations spent on the current frame."
+    )
+    prune_every_frames: int = Field(
+        1, ge=1, description="Prune low-opacity and oversized Gaussians every N mapped frames."
     )
 
 

@@ -1,0 +1,329 @@
+"""The per-sequence online loop: a small state machine over TRACKING and LOST.
+
+Per frame (paper sec. 3.1, with the recovery the hard case needs):
+
+TRACKING  match against the reference keyframe, solve T_tk (Eq. 1–2), gate (Eq. 3).
+          gate open → accept, keyframe policy, map (Eq. 5).
+          gate closed → relocalize now (below); failing that → LOST.
+LOST      the static map is frozen; the pose follows a constant-velocity motion prior.
+          Relocalize (Eq. 4): up to |C_t| keyframes retrieved by global descriptor, plus a view
+          rendered from the static map at the motion-prior pose (after a long blind interval
+          the camera has moved on, pre-flush keyframes overlap too little, but the map holds the
+          colon ahead of them); keep the hypothesis with the highest ρ; accept only if it passes
+          the gate. Otherwise track against the previous frame: once `reanchor_frames`
+          consecutive frames track reliably against each other, re-anchor at the motion-prior
+          pose and resume TRACKING from a new keyframe.
+          On recovery the blind frames' poses are interpolated between the last reliable pose
+          and the recovered one (an offline tool may revise them).
+
+With memory.enabled = false the loop is the paper's baseline: every frame is tracked against
+the last keyframe and mapped; no gate, no relocalization.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from endomd_batch.config.models import EndoMDConfig
+from endomd_batch.data.framestore import Frame
+from endomd_batch.geometry.se3 import inv, rotation_angle_deg
+from endomd_batch.matching.base import Matches, MatchImage
+from endomd_batch.slam.gate import gate
+from endomd_batch.slam.mapper import MapView, StaticMapper
+from endomd_batch.slam.memory import Keyframe, KeyframeBank
+from endomd_batch.slam.motion import interpolate, mean_velocity
+from endomd_batch.slam.tracker import DepthView, TrackResult, track
+from endomd_batch.splat import Camera
+
+
+class Mode(Enum):
+    TRACKING = "tracking"
+    LOST = "lost"
+
+
+class FramePath(str, Enum):
+    """Which path gave a frame its pose (the `path` column of frames.csv)."""
+
+    INIT = "init"
+    TRACKED = "tracked"
+    RELOCALIZED = "relocalized"
+    REANCHORED = "reanchored"
+    LOST = "lost"
+
+
+class MatcherLike(Protocol):
+    def match(self, ref: MatchImage, cur: MatchImage) -> Matches: ...
+
+    def descriptor(self, img: MatchImage) -> np.ndarray: ...
+
+
+@dataclass
+class FrameLog:
+    frame: int  # original frame index
+    position: int  # frame-store position
+    gate: bool
+    rho: float
+    n_valid: int
+    relocalized: bool
+    keyframe: bool
+    track_ms: float
+    map_ms: float
+    n_static: int
+    path: FramePath
+    mapped: bool
+
+
+@dataclass
+class SlamResult:
+    poses: np.ndarray  # (N, 4, 4) camera-to-world per processed frame
+    frame_index: np.ndarray  # (N,) original indices
+    logs: list[FrameLog]
+    mapper: StaticMapper
+    keyframes: list[int] = field(default_factory=list)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@dataclass
+class _Candidate:
+    pose: np.ndarray
+    result: TrackResult
+
+
+class SlamSystem:
+    def __init__(self, cfg: EndoMDConfig, K: np.ndarray, width: int, height: int,
+                 matcher: MatcherLike, device: torch.device | None = None):
+        self.cfg = cfg
+        self.K = np.asarray(K, np.float64)
+        self.matcher = matcher
+        self.device = device or resolve_device(cfg.device)
+        self.rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.camera = Camera.from_K(self.K, width, height)
+        self.mapper = StaticMapper(cfg, self.camera, self.device, self.rng)
+        self.bank = KeyframeBank(cfg.memory.bank_size, cfg.memory.protect_recent)
+        self.mode = Mode.TRACKING
+        self.ref: Keyframe | None = None
+        self.poses: list[np.ndarray] = []
+        self.reliable: list[bool] = []
+        self.logs: list[FrameLog] = []
+        self.recent_reliable: deque[np.ndarray] = deque(maxlen=cfg.memory.motion_prior_frames + 1)
+        self.velocity = np.eye(4)
+        self.lost_since: int | None = None  # list index of the first lost frame
+        self.chain: list[tuple[int, np.ndarray]] = []  # (list index, pose rel. to chain start)
+        self.prev: tuple[MatchImage, DepthView] | None = None
+        self.window: deque[MapView] = deque(maxlen=max(cfg.mapping.window_keyframes, 1))
+        self.keyframe_positions: list[int] = []
+        self.transient_alpha_prev: np.ndarray | None = None  # from the transient field (issue 5)
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _track(self, ref_img: MatchImage, ref_depth: DepthView, img: MatchImage,
+               dv: DepthView) -> TrackResult:
+        m = self.matcher.match(ref_img, img)
+        return track(m, dv, ref_depth, self.K, self.cfg.tracking, self.cfg.matching.grid_step_px,
+                     transient_alpha=self.transient_alpha_prev)
+
+    def _gate(self, r: TrackResult) -> bool:
+        return r.solved and gate(r.rho, r.n_valid, self.cfg.gate)
+
+    def _prior_pose(self) -> np.ndarray:
+        last = self.poses[-1]
+        lost_for = 0 if self.lost_since is None else len(self.poses) - self.lost_since
+        if lost_for >= self.cfg.memory.motion_prior_max_frames:
+            return last.copy()
+        return last @ self.velocity
+
+    def _make_keyframe(self, f: Frame, img: MatchImage, pose: np.ndarray) -> Keyframe:
+        kf = Keyframe(f.position, pose.copy(), f.rgb, f.depth, f.valid, self.matcher.descriptor(img))
+        self.bank.add(kf)
+        self.ref = kf
+        self.keyframe_positions.append(f.position)
+        return kf
+
+    def _needs_keyframe(self, pose: np.ndarray, rho: float) -> bool:
+        t = self.cfg.tracking
+        rel = inv(self.ref.pose) @ pose
+        return (rho < t.keyframe_min_rho
+                or np.linalg.norm(rel[:3, 3]) > t.keyframe_max_translation_mm
+                or rotation_angle_deg(rel[:3, :3]) > t.keyframe_max_rotation_deg)
+
+    def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool) -> float:
+        t0 = time.perf_counter()
+        view = MapView.from_numpy(f.rgb, f.depth, f.valid, pose, self.device)
+        self.mapper.map_frame(view, list(self.window))
+        if is_keyframe and self.cfg.mapping.window_keyframes > 0:
+            self.window.append(view)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return (time.perf_counter() - t0) * 1000.0
+
+    def _relocalize(self, img: MatchImage, dv: DepthView) -> _Candidate | None:
+        """Eq. 4 over retrieved keyframes plus the map rendered at the motion-prior pose."""
+        desc = self.matcher.descriptor(img)
+        cands: list[_Candidate] = []
+        for kf in self.bank.retrieve(desc, self.cfg.memory.candidates):
+            r = self._track(MatchImage(kf.position, kf.rgb), DepthView(kf.depth, kf.valid), img, dv)
+            cands.append(_Candidate(kf.pose @ r.T_cur_to_ref, r))
+        if len(self.mapper.field):
+            prior = self._prior_pose()
+            w2c = torch.from_numpy(inv(prior)).to(self.device, torch.float32)
+            out = self.mapper.render(w2c)
+            rgb = (out.rgb.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
+            depth = out.depth.cpu().numpy().astype(np.float32)
+            valid = (out.alpha.cpu().numpy() > self.cfg.memory.render_min_alpha) & (depth > 0)
+            # a rendered view has no store position: match it uncached (it changes with the map)
+            base = getattr(self.matcher, "matcher", self.matcher)
+            m = base.match(MatchImage(-1, rgb), img)
+            r = track(m, dv, DepthView(depth, valid), self.K, self.cfg.tracking,
+                      self.cfg.matching.grid_step_px, transient_alpha=self.transient_alpha_prev)
+            cands.append(_Candidate(prior @ r.T_cur_to_ref, r))
+        good = [c for c in cands if c.result.solved]
+        if not good:
+            return None
+        best = max(good, key=lambda c: c.result.rho)
+        return best if self._gate(best.result) else None
+
+    def _fill_lost_interval(self, end: int) -> None:
+        """Interpolate the poses of the blind frames between the last reliable one and `end`."""
+        start = (self.lost_since or end) - 1
+        if start < 0:
+            return
+        a, b = self.poses[start], self.poses[end]
+        n = end - start
+        for k in range(start + 1, end):
+            self.poses[k] = interpolate(a, b, (k - start) / n)
+
+    def _accept(self, pose: np.ndarray) -> None:
+        self.recent_reliable.append(pose.copy())
+        self.velocity = mean_velocity(list(self.recent_reliable))
+
+    # -- the loop -----------------------------------------------------------------------------
+    def process(self, f: Frame) -> FrameLog:
+        t0 = time.perf_counter()
+        img = MatchImage(f.position, f.rgb)
+        dv = DepthView(f.depth, f.valid)
+        memory = self.cfg.memory.enabled
+        rho, n_valid, ok, reloc, is_kf = 1.0, int(f.valid.sum()), True, False, False
+        if self.ref is None:
+            pose, path = np.eye(4), FramePath.INIT
+            self._make_keyframe(f, img, pose)
+            is_kf = True
+        else:
+            cand: _Candidate | None = None
+            if self.mode is Mode.TRACKING:
+                r = self._track(MatchImage(self.ref.position, self.ref.rgb),
+                                DepthView(self.ref.depth, self.ref.valid), img, dv)
+                cand = _Candidate(self.ref.pose @ r.T_cur_to_ref, r)
+                if not memory or self._gate(r):
+                    path = FramePath.TRACKED
+                else:
+                    cand, path = None, FramePath.LOST
+            if cand is None and memory:
+                cand = self._relocalize(img, dv)
+                path = FramePath.RELOCALIZED if cand is not None else FramePath.LOST
+            if cand is not None:
+                pose, rho, n_valid = cand.pose, cand.result.rho, cand.result.n_valid
+                reloc = path is FramePath.RELOCALIZED
+            else:
+                pose, path = self._lost_step(f, img, dv)
+                ok = path is FramePath.REANCHORED
+                rho = self._last_rho
+                n_valid = self._last_n_valid
+            if path is FramePath.LOST:
+                ok = False
+        self.poses.append(pose)
+        self.reliable.append(ok)
+        idx = len(self.poses) - 1
+        if ok and path is not FramePath.INIT:
+            if self.mode is Mode.LOST:
+                self._fill_lost_interval(idx)
+                self.mode = Mode.TRACKING
+            self.lost_since = None
+            self.chain = []
+            self._accept(pose)
+            if reloc or path is FramePath.REANCHORED or self._needs_keyframe(pose, rho):
+                self._make_keyframe(f, img, pose)
+                is_kf = True
+        elif path is FramePath.INIT:
+            self._accept(pose)
+        else:
+            if self.mode is Mode.TRACKING:
+                self.mode = Mode.LOST
+                self.lost_since = idx
+        track_ms = (time.perf_counter() - t0) * 1000.0
+        mapped = ok or not memory
+        map_ms = self._map(f, pose, is_kf) if mapped else 0.0
+        self.prev = (img, dv)
+        log = FrameLog(
+            frame=f.index, position=f.position, gate=ok, rho=float(rho), n_valid=int(n_valid),
+            relocalized=reloc, keyframe=is_kf, track_ms=track_ms, map_ms=map_ms,
+            n_static=len(self.mapper.field), path=path, mapped=mapped,
+        )
+        self.logs.append(log)
+        return log
+
+    _last_rho: float = 0.0
+    _last_n_valid: int = 0
+
+    def _lost_step(self, f: Frame, img: MatchImage, dv: DepthView) -> tuple[np.ndarray, FramePath]:
+        """No keyframe and no map view matched: motion prior, and re-anchoring when possible."""
+        prior = self._prior_pose()
+        idx = len(self.poses)
+        self._last_rho, self._last_n_valid = 0.0, 0
+        if self.prev is not None:
+            r = self._track(self.prev[0], self.prev[1], img, dv)
+            self._last_rho, self._last_n_valid = r.rho, r.n_valid
+            if self._gate(r):
+                if not self.chain:
+                    self.chain = [(idx - 1, np.eye(4))]
+                start_rel = self.chain[-1][1] @ r.T_cur_to_ref
+                self.chain.append((idx, start_rel))
+            else:
+                self.chain = []
+        if len(self.chain) > self.cfg.memory.reanchor_frames:
+            # re-anchor: the chain's first frame keeps its motion-prior pose, the rest follow
+            # their frame-to-frame motion
+            first_idx, _ = self.chain[0]
+            anchor = self.poses[first_idx]
+            for k, rel in self.chain[1:-1]:
+                self.poses[k] = anchor @ rel
+            pose = anchor @ self.chain[-1][1]
+            # the chain's motion is the best velocity estimate now
+            rels = [anchor @ rel for _, rel in self.chain]
+            self.recent_reliable.clear()
+            self.recent_reliable.extend(rels[-(self.cfg.memory.motion_prior_frames + 1):])
+            return pose, FramePath.REANCHORED
+        return prior, FramePath.LOST
+
+    def result(self) -> SlamResult:
+        return SlamResult(
+            poses=np.stack(self.poses) if self.poses else np.zeros((0, 4, 4)),
+            frame_index=np.array([lg.frame for lg in self.logs], dtype=np.int64),
+            logs=self.logs,
+            mapper=self.mapper,
+            keyframes=list(self.keyframe_positions),
+        )
+
+
+def run_sequence(frames, cfg: EndoMDConfig, K: np.ndarray, width: int, height: int,
+                 matcher: MatcherLike, device: torch.device | None = None,
+                 progress=None) -> SlamResult:
+    """Run the loop over an iterable of Frames (e.g. a FrameStore)."""
+    system = SlamSystem(cfg, K, width, height, matcher, device)
+    n = len(frames) if hasattr(frames, "__len__") else None
+    for i, f in enumerate(frames):
+        log = system.process(f)
+        if progress is not None:
+            progress(i + 1, n, log)
+    return system.result()
