@@ -9,7 +9,9 @@ also both backends on the GPU and gsplat at 675x540 with 100k Gaussians.
 Each configuration runs in a fresh subprocess so that its peak resident memory can be measured
 (peak RSS minus RSS before the first render). Time = best and median of --reps runs after one
 warm-up; the loss is sum(rgb) + sum(depth) + sum(alpha), backward to every parameter and the pose.
-On a shared machine the best of several runs is the figure to compare.
+On a shared machine the best of several runs is the figure to compare; with more torch threads
+than free cores, OpenMP's spin-waiting can slow every run many-fold (use --threads 1 or
+OMP_WAIT_POLICY=PASSIVE there).
 
     .venv/bin/python scripts/benchmark_render.py [--reps 5] [--device cpu|cuda|all]
 """
@@ -37,9 +39,11 @@ def _rss_bytes() -> int:
 
 
 def run_one(n: int, width: int, height: int, device: str, backend: str, reps: int,
-            isotropic: bool) -> dict:
+            isotropic: bool, threads: int) -> dict:
     import torch
 
+    if threads:
+        torch.set_num_threads(threads)
     from endomd_batch.splat import RenderSettings, render
     from endomd_batch.splat.testing import colon_camera, random_gaussians
 
@@ -113,6 +117,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--device", choices=["cpu", "cuda", "all"], default="all")
     ap.add_argument("--anisotropic", action="store_true", help="3 scales + rotation per Gaussian")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.one:
@@ -139,13 +144,14 @@ def main() -> None:
 
     iso = not a.anisotropic
     print(f"splat render benchmark: {'isotropic' if iso else 'anisotropic'} Gaussians, "
-          f"reps={a.reps}, CPU threads={torch.get_num_threads()}")
+          f"reps={a.reps}, CPU threads={a.threads or torch.get_num_threads()}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}")
     header = ("| device | backend | N | image | fwd+bwd best (ms) | median (ms) | fwd no-grad (ms) "
               "| peak mem (MB) | mean alpha | issue bar (ms) |")
     print(header)
     print("|---" * (header.count("|") - 1) + "|")
     for run in runs:
-        res = _child({**run, "reps": a.reps, "isotropic": iso})
+        res = _child({**run, "reps": a.reps, "isotropic": iso, "threads": a.threads})
         if "error" in res:
             print(f"| {run['device']} | {run['backend']} | {run['n']} | {run['width']}x{run['height']} "
                   f"| error: {res['error']} |")

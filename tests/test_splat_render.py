@@ -146,3 +146,16 @@ def test_camera_scaling_keeps_pixel_centres():
     assert (half.width, half.height) == (50, 40)
     assert half.cx == pytest.approx(24.5) and half.fx == pytest.approx(25.0)
     torch.testing.assert_close(Camera.from_K(cam.K(F64), 100, 80).K(F64), cam.K(F64))
+
+
+def test_render_and_gradients_are_deterministic():
+    cam, base = _scene(10, n=300)
+    outs = []
+    for _ in range(2):
+        g = Gaussians(*(t.clone().requires_grad_() for t in (base.means, base.log_scales,
+                                                             base.logit_opacities, base.colors)))
+        r = render(g, cam, EYE)
+        (r.rgb.sum() + r.depth.sum() + r.alpha.sum()).backward()
+        outs.append((r.rgb.detach(), g.means.grad, g.log_scales.grad, g.colors.grad))
+    for a, b in zip(*outs, strict=True):
+        assert torch.equal(a, b)

@@ -60,22 +60,20 @@ class TileLayout:
         return self.n_tx * self.n_ty
 
 
-def _rect_min_quadratic(x0, x1, y0, y1, a, b, c):
-    """Minimum of a dx^2 + 2 b dx dy + c dy^2 (positive definite) over [x0,x1] x [y0,y1]."""
-    inside = (x0 <= 0) & (x1 >= 0) & (y0 <= 0) & (y1 >= 0)
+def _rect_hit(x0, x1, y0, y1, a, b, c, level):
+    """Whether min over [x0,x1] x [y0,y1] of a dx^2 + 2 b dx dy + c dy^2 is <= level.
 
-    def q(dx, dy):
-        return a * dx * dx + 2.0 * b * dx * dy + c * dy * dy
-
-    best = None
-    for X in (x0, x1):
-        dy = torch.minimum(torch.maximum(-b * X / c, y0), y1)
-        v = q(X, dy)
-        best = v if best is None else torch.minimum(best, v)
-    for Y in (y0, y1):
-        dx = torch.minimum(torch.maximum(-b * Y / a, x0), x1)
-        best = torch.minimum(best, q(dx, Y))
-    return torch.where(inside, torch.zeros_like(best), best)
+    The quadratic is convex with its minimum at the origin, so over the rectangle the minimum is
+    on an edge facing the origin (or 0 when the origin is inside): check the facing x-edge and
+    the facing y-edge (a coordinate clamped to 0 stands for "inside that range").
+    """
+    xe = torch.maximum(x0, x1.clamp(max=0.0))
+    ye = torch.maximum(y0, y1.clamp(max=0.0))
+    dy = torch.minimum(torch.maximum(-b * xe / c, y0), y1)
+    dx = torch.minimum(torch.maximum(-b * ye / a, x0), x1)
+    q1 = xe * (a * xe + 2.0 * b * dy) + c * dy * dy
+    q2 = dx * (a * dx + 2.0 * b * ye) + c * ye * ye
+    return torch.minimum(q1, q2) <= level
 
 
 @torch.no_grad()
@@ -87,31 +85,32 @@ def bin_tiles(proj: Projected, camera: Camera, settings: RenderSettings) -> Tile
     dev = proj.means2d.device
     m = proj.depths.shape[0]
     order = torch.sort(proj.depths.detach(), stable=True).indices
-    mx, my = proj.means2d.detach()[order].unbind(-1)
+    # depth-ordered per-Gaussian data: mx, my, a, b, c, level
+    gd = torch.cat([proj.means2d.detach(), proj.conics.detach(), proj.level.unsqueeze(1)],
+                   dim=1)[order]
+    mx, my = gd[:, 0], gd[:, 1]
     hx, hy = proj.extent_px[order].unbind(-1)
-    tx0 = ((mx - hx).clamp(0, W - 1) / ts).floor().long()
-    tx1 = ((mx + hx).clamp(0, W - 1) / ts).floor().long()
-    ty0 = ((my - hy).clamp(0, H - 1) / ts).floor().long()
-    ty1 = ((my + hy).clamp(0, H - 1) / ts).floor().long()
+    tx0 = ((mx - hx).clamp(0, W - 1) / ts).floor().int()
+    tx1 = ((mx + hx).clamp(0, W - 1) / ts).floor().int()
+    ty0 = ((my - hy).clamp(0, H - 1) / ts).floor().int()
+    ty1 = ((my + hy).clamp(0, H - 1) / ts).floor().int()
     nx = tx1 - tx0 + 1
-    n = nx * (ty1 - ty0 + 1)
+    n = (nx * (ty1 - ty0 + 1)).long()
     rank = torch.repeat_interleave(torch.arange(m, device=dev), n)
     first = torch.cumsum(n, 0) - n
-    off = torch.arange(rank.numel(), device=dev) - first[rank]
-    nxr = nx[rank]
-    ptx = tx0[rank] + off % nxr
-    pty = ty0[rank] + torch.div(off, nxr, rounding_mode="floor")
+    ints = torch.stack([tx0, ty0, nx, first.int()], dim=1).index_select(0, rank)
+    off = torch.arange(rank.numel(), device=dev, dtype=torch.int32) - ints[:, 3]
+    ptx = ints[:, 0] + off % ints[:, 2]
+    pty = ints[:, 1] + torch.div(off, ints[:, 2], rounding_mode="floor")
 
-    # Exact cull: drop a pair when the ellipse misses all pixel centres of the tile.
-    a, b, c = proj.conics.detach()[order][rank].unbind(-1)
-    mxr, myr = mx[rank], my[rank]
-    x0 = (ptx * ts).to(mx.dtype) - mxr
-    x1 = torch.clamp(ptx * ts + (ts - 1), max=W - 1).to(mx.dtype) - mxr
-    y0 = (pty * ts).to(mx.dtype) - myr
-    y1 = torch.clamp(pty * ts + (ts - 1), max=H - 1).to(mx.dtype) - myr
-    qmin = _rect_min_quadratic(x0, x1, y0, y1, a, b, c)
-    hit = qmin <= proj.level[order][rank]
-    rank, tile = rank[hit], (pty * n_tx + ptx)[hit].int()
+    # Exact cull: drop a pair when the cut ellipse misses every pixel centre of the tile.
+    mxr, myr, a, b, c, level = gd.index_select(0, rank).unbind(-1)
+    x0 = (ptx * ts).to(gd.dtype) - mxr
+    x1 = torch.clamp(ptx * ts + (ts - 1), max=W - 1).to(gd.dtype) - mxr
+    y0 = (pty * ts).to(gd.dtype) - myr
+    y1 = torch.clamp(pty * ts + (ts - 1), max=H - 1).to(gd.dtype) - myr
+    hit = _rect_hit(x0, x1, y0, y1, a, b, c, level)
+    rank, tile = rank[hit], (pty * n_tx + ptx)[hit]
     # pairs were generated in depth order, so a stable sort by tile keeps depth order per tile
     tile, perm = torch.sort(tile, stable=True)
     pair_gauss = order[rank[perm]]
@@ -146,36 +145,35 @@ def _pixel_basis(ts: int, dtype, device) -> torch.Tensor:
     return torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y], dim=-1)
 
 
-def _pad(t: torch.Tensor, fill: float) -> torch.Tensor:
-    return torch.cat([t, t.new_full((1, *t.shape[1:]), fill)])
+def _chunk_forward(basis_t, coef_b, scale_b, t0, amax, tmin):
+    """alpha_raw, alpha, 1 - alpha, thresholded T_incl and weights, each (B, K, P), of a chunk.
 
-
-def _chunk_forward(basis, coef_b, scale_b, t0, amax, tmin):
-    """alpha, 1 - alpha, thresholded T_incl and weights (B,P,K) of one chunk.
-
-    coef_b (B,6,K): the exponent minus the per-pair threshold, so `ps > 0` marks pixels where the
-    Gaussian counts; scale_b (B,1,K) = exp(threshold). t0 (B,P): transmittance carried in.
+    Layout (B tiles, K pairs in depth order, P pixels): pixels contiguous, so scans along K
+    vectorise over pixels and the products with the 5 features are wide matmuls.
+    coef_b (B, K, 6): the exponent minus the per-pair threshold, so `ps > 0` marks pixels where
+    the Gaussian counts; scale_b (B, K, 1) = exp(threshold); t0 (B, 1, P): transmittance in.
     """
-    ps = torch.matmul(basis, coef_b)
+    b, k, _ = coef_b.shape
+    ps = torch.mm(coef_b.reshape(b * k, 6), basis_t).view(b, k, -1)
     # exp of far-negative numbers takes a slow path: clamp first, then zero where ps <= 0
     e = ps.clamp_min_(-30.0).exp_()
     alpha_raw = F.threshold(e, 1.0, 0.0, inplace=True).mul_(scale_b)
     alpha = alpha_raw.clamp_max(amax)
     om = torch.rsub(alpha, 1.0)
-    t_incl = torch.cumprod(om, -1)
+    t_incl = torch.cumprod(om, 1)
     if t0 is not None:
-        t_incl.mul_(t0.unsqueeze(-1))
+        t_incl.mul_(t0)
     F.threshold(t_incl, tmin, 0.0, inplace=True)  # early termination: T stays 0 afterwards
     w = torch.div(t_incl, om).mul_(alpha)  # alpha * T_excl
     return alpha_raw, alpha, om, t_incl, w
 
 
 def _gather(idx, coef_p, scale_p, feat_p):
-    """Per-chunk (B,6,K) coefficients, (B,1,K) scales and (B,K,5) features of the pairs idx."""
+    """Per-chunk (B,K,6) coefficients, (B,K,1) scales and (B,K,5) features of the pairs idx."""
     b, k = idx.shape
     flat = idx.reshape(-1)
-    return (coef_p.index_select(0, flat).view(b, k, 6).transpose(1, 2),
-            scale_p.index_select(0, flat).view(b, 1, k),
+    return (coef_p.index_select(0, flat).view(b, k, 6),
+            scale_p.index_select(0, flat).view(b, k, 1),
             feat_p.index_select(0, flat).view(b, k, 5))
 
 
@@ -185,31 +183,27 @@ class _Record:
 
     tiles: torch.Tensor  # (B,) tile ids
     idx: torch.Tensor  # (B, kc) pair indices (n_pairs = padding)
-    t0: torch.Tensor | None  # (B, P) transmittance carried in (None: 1)
+    t0: torch.Tensor | None  # (B, 1, P) transmittance carried in (None: 1)
     cache: tuple[torch.Tensor, ...] | None = None  # (-alpha_raw unclamped, 1 - alpha, T, w, feat)
 
 
 class _TileComposite(torch.autograd.Function):
-    """(pair coefficients, pair features) -> per-tile [rgb, z, 1]-weighted sums (n_tiles, P, 5).
+    """(pair coefficients, pair features) -> per-tile [rgb, z, 1]-weighted sums (n_tiles, 5, P).
 
     Each group of tiles walks its depth-sorted lists chunk by chunk, carrying the transmittance;
     tiles whose pixels have all terminated (or whose lists are done) leave the group.
     """
 
     @staticmethod
-    def forward(ctx, coef, feat, scale, layout: TileLayout, consts):
+    def forward(ctx, coef_p, feat_p, scale_p, layout: TileLayout, consts):
         amax, tmin, cache_left = consts
         if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]):
             cache_left = 0
         ts = layout.tile_size
         P = ts * ts
-        dev = coef.device
-        basis = _pixel_basis(ts, coef.dtype, dev)
-        coef_p = _pad(coef, 0.0)
-        coef_p[-1, 0] = -1.0e4  # padding: never counts
-        feat_p = _pad(torch.cat([feat, feat.new_ones(feat.shape[0], 1)], dim=1), 0.0)
-        scale_p = _pad(scale, 0.0)
-        out = coef.new_zeros(layout.n_tiles, P, 5)
+        dev = coef_p.device
+        basis_t = _pixel_basis(ts, coef_p.dtype, dev).T.contiguous()  # (6, P)
+        out = coef_p.new_zeros(layout.n_tiles, 5, P)
         records: list[_Record] = []
         for g in layout.groups:
             tiles, starts, counts, kc = g.tiles, g.starts, g.counts, g.kc
@@ -220,8 +214,8 @@ class _TileComposite(torch.autograd.Function):
                 ar = torch.arange(k0, k0 + k, device=dev)
                 idx = torch.where(ar < counts.unsqueeze(1), starts.unsqueeze(1) + ar, layout.n_pairs)
                 cb, sb, fb = _gather(idx, coef_p, scale_p, feat_p)
-                alpha_raw, _, om, t_incl, w = _chunk_forward(basis, cb, sb, t, amax, tmin)
-                out.index_add_(0, tiles, torch.bmm(w, fb))
+                alpha_raw, _, om, t_incl, w = _chunk_forward(basis_t, cb, sb, t, amax, tmin)
+                out.index_add_(0, tiles, torch.bmm(fb.transpose(1, 2), w))  # (B, 5, P)
                 rec = _Record(tiles, idx, t)
                 if cache_left >= w.numel():
                     cache_left -= w.numel()
@@ -231,8 +225,8 @@ class _TileComposite(torch.autograd.Function):
                 k0 += k
                 if k0 >= k_max:
                     break
-                t = t_incl[..., -1]
-                alive = t.any(dim=1) & (counts > k0)
+                t = t_incl[:, -1:, :]
+                alive = t.flatten(1).any(dim=1) & (counts > k0)
                 if not bool(alive.all()):
                     sel = alive.nonzero().squeeze(1)
                     if sel.numel() == 0:
@@ -253,40 +247,39 @@ class _TileComposite(torch.autograd.Function):
         amax, tmin, _ = ctx.consts
         layout = ctx.layout
         P = layout.tile_size * layout.tile_size
-        basis = _pixel_basis(layout.tile_size, coef_p.dtype, coef_p.device)
-        basis_t = basis.T.contiguous()
+        basis_t = _pixel_basis(layout.tile_size, coef_p.dtype, coef_p.device).T.contiguous()
         grad_out = grad_out.contiguous()
         # per pixel of each tile: sum of w * v over the chunks after the current one
-        suffix_after = grad_out.new_zeros(layout.n_tiles, P)
+        suffix_after = grad_out.new_zeros(layout.n_tiles, 1, P)
         idxs, g_coefs, g_feats = [], [], []
         for rec in reversed(ctx.records):
             idx = rec.idx
-            g5 = grad_out.index_select(0, rec.tiles)  # (B, P, 5)
+            g5t = grad_out.index_select(0, rec.tiles)  # (B, 5, P)
             if rec.cache is not None:
                 neg_ac, om, t_incl, w, f = rec.cache  # read-only below
             else:
                 cb, sb, f = _gather(idx, coef_p, scale_p, feat_p)
-                alpha_raw, _, om, t_incl, w = _chunk_forward(basis, cb, sb, rec.t0, amax, tmin)
+                alpha_raw, _, om, t_incl, w = _chunk_forward(basis_t, cb, sb, rec.t0, amax, tmin)
                 # -alpha_raw where alpha was not clamped, else 0 (no gradient through the clamp)
                 neg_ac = F.threshold(alpha_raw.neg_(), -amax, 0.0, inplace=True)
-            v = torch.bmm(g5, f.transpose(1, 2))  # dL/dw per (pixel, Gaussian)
-            cwv = torch.mul(w, v).cumsum_(-1)
-            total = cwv[..., -1:] + suffix_after.index_select(0, rec.tiles).unsqueeze(-1)
+            v = torch.bmm(f, g5t)  # (B, K, P): dL/dw per (Gaussian, pixel)
+            cwv = torch.mul(w, v).cumsum_(1)
+            total = cwv[:, -1:, :] + suffix_after.index_select(0, rec.tiles)
             suffix = torch.sub(total, cwv)  # sum over later Gaussians of w v
-            suffix_after.index_copy_(0, rec.tiles, total.squeeze(-1))
+            suffix_after.index_copy_(0, rec.tiles, total)
             # dL/dalpha = (T_incl v - suffix) / (1 - alpha); dalpha/dexponent = alpha_raw
             gp = suffix.sub_(v.mul_(t_incl)).mul_(neg_ac).div_(om)
             idxs.append(idx.reshape(-1))
-            g_coefs.append(torch.matmul(basis_t, gp).transpose(1, 2).reshape(-1, 6))
-            g_feats.append(torch.bmm(w.transpose(1, 2), g5).reshape(-1, 5))
-        g_coef = torch.zeros_like(coef_p)
+            g_coefs.append(torch.mm(basis_t, gp.view(-1, P).t()))  # (6, B*K)
+            g_feats.append(torch.bmm(g5t, w.transpose(1, 2)).transpose(1, 2).reshape(-1, 5))
+        g_coef_t = coef_p.new_zeros(6, coef_p.shape[0])
         g_feat = torch.zeros_like(feat_p)
         if idxs:
             idx = torch.cat(idxs)
             # each real pair occurs once; the padding row collects junk and is dropped
-            g_coef.index_copy_(0, idx, torch.cat(g_coefs))
+            g_coef_t.index_copy_(1, idx, torch.cat(g_coefs, dim=1))
             g_feat.index_copy_(0, idx, torch.cat(g_feats))
-        return g_coef[:-1], g_feat[:-1, :4], None, None, None
+        return g_coef_t.t(), g_feat, None, None, None
 
 
 def rasterize_torch(proj: Projected, camera: Camera, settings: RenderSettings,
@@ -302,31 +295,42 @@ def rasterize_torch(proj: Projected, camera: Camera, settings: RenderSettings,
     if layout is None:
         layout = bin_tiles(proj, camera, settings)
     ts = layout.tile_size
-    g = layout.pair_gauss
-    pack = torch.cat([proj.means2d, proj.conics, proj.log_opacities.unsqueeze(1), proj.colors,
-                      proj.depths.unsqueeze(1)], dim=1)
-    pf = pack[g]
-    tile = layout.pair_tile
+    m = proj.depths.shape[0]
+    logo = proj.log_opacities.unsqueeze(1)
+    # per Gaussian geometry [mean (2), conic (3), log-opacity, cut level] and features
+    # [rgb (3), z, 1 (alpha)], plus one padding row (index m) that never counts: the pair lists
+    # are padded with pair n_pairs, which maps to it. (Whole-tensor gathers and unbind: slicing
+    # columns would cost a zero-filled copy each in backward.)
+    geo = torch.cat([
+        torch.cat([proj.means2d, proj.conics, logo, proj.level.unsqueeze(1)], dim=1),
+        logo.new_tensor([[0.0, 0.0, 0.0, 0.0, 0.0, -1.0e4, -2.0e4]]),  # exponent - thr = -1e4
+    ])
+    feat = torch.cat([
+        torch.cat([proj.colors, proj.depths.unsqueeze(1), torch.ones_like(logo)], dim=1),
+        logo.new_zeros(1, 5),
+    ])
+    g = torch.cat([layout.pair_gauss, layout.pair_gauss.new_tensor([m])])
+    mx, my, a, b, c, logo, level = geo.index_select(0, g).unbind(1)
+    tile = torch.cat([layout.pair_tile, layout.pair_tile.new_zeros(1)])
     half = 0.5 * (ts - 1)
-    cx = (tile % layout.n_tx).to(pf.dtype) * ts + half
-    cy = torch.div(tile, layout.n_tx, rounding_mode="floor").to(pf.dtype) * ts + half
-    mlx = pf[:, 0] - cx
-    mly = pf[:, 1] - cy
-    a, b, c, logo = pf[:, 2], pf[:, 3], pf[:, 4], pf[:, 5]
+    cx = (tile % layout.n_tx).to(mx.dtype) * ts + half
+    cy = torch.div(tile, layout.n_tx, rounding_mode="floor").to(mx.dtype) * ts + half
+    mlx = mx - cx
+    mly = my - cy
     amx = a * mlx
     cmy = c * mly
     bmx = b * mlx
     bmy = b * mly
+    # the exponent minus the per-pair threshold thr = log(o) - level/2 (alpha_min, cutoff_sigma),
+    # so that "counts" is "> 0"; thr is a constant, log(o) keeps its gradient
+    thr = logo.detach() - 0.5 * level
     coef = torch.stack(
-        [logo - 0.5 * (amx * mlx + 2.0 * bmx * mly + cmy * mly),
+        [logo - thr - 0.5 * (amx * mlx + 2.0 * bmx * mly + cmy * mly),
          amx + bmy, cmy + bmx, -0.5 * a, -b, -0.5 * c],
         dim=1,
     )
-    # shift the exponent by the per-pair threshold log(o) - level/2 (alpha_min and cutoff_sigma)
-    thr = logo.detach() - 0.5 * proj.level[g]
-    coef = coef - torch.nn.functional.pad(thr.unsqueeze(1), (0, 5))
     consts = (settings.alpha_max, settings.transmittance_min, settings.cache_elements)
-    out = _TileComposite.apply(coef, pf[:, 6:10], thr.exp(), layout, consts)
-    img = (out.view(layout.n_ty, layout.n_tx, ts, ts, 5).permute(0, 2, 1, 3, 4)
+    out = _TileComposite.apply(coef, feat.index_select(0, g), thr.exp(), layout, consts)
+    img = (out.view(layout.n_ty, layout.n_tx, 5, ts, ts).permute(0, 3, 1, 4, 2)
            .reshape(layout.n_ty * ts, layout.n_tx * ts, 5)[:H, :W])
     return img[..., :3], img[..., 3], img[..., 4]
