@@ -54,3 +54,15 @@ def test_gsplat_matches_torch_backend(isotropic):
     for a, b in zip(gt, gg, strict=True):
         cos = torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), dim=0)
         assert float(cos) > 0.98
+
+
+@needs_cuda
+def test_torch_backend_on_cuda_matches_cpu():
+    cam = colon_camera(64, 48)
+    g = random_gaussians(2000, cam, generator=torch.Generator().manual_seed(2))
+    s = RenderSettings(backend="torch")
+    cpu = render(g, cam, torch.eye(4), s)
+    gc = type(g)(*(t.cuda() for t in (g.means, g.log_scales, g.logit_opacities, g.colors)))
+    gpu = render(gc, cam, torch.eye(4, device="cuda"), s)
+    torch.testing.assert_close(gpu.rgb.cpu(), cpu.rgb, atol=1e-4, rtol=0)
+    torch.testing.assert_close(gpu.alpha.cpu(), cpu.alpha, atol=1e-4, rtol=0)

@@ -7,18 +7,19 @@ The reference backend. Semantics per pixel, Gaussians in increasing camera z:
   T_i (1 - alpha_i) < transmittance_min, where the pixel stops (the CUDA renderers' early exit).
 Outputs: rgb = sum w c, depth_sum = sum w z, alpha = sum w.
 
-How it stays fast and bounded:
+How it stays fast and bounded (never an N_gaussians x N_pixels tensor):
   * Gaussians are sorted by depth once; (tile, Gaussian) pairs come from each Gaussian's cut
     ellipse, and a pair is dropped when the ellipse misses every pixel centre of the tile (exact:
     the pair could not contribute).
-  * Tiles are processed in groups of similar pair counts with padded per-tile lists; at most
-    `chunk_elements` (pixel x Gaussian) entries are live at once; long lists are split along the
-    Gaussians with the transmittance carried over, and a group stops once all its pixels have
-    terminated.
+  * Tiles are processed in groups of similar pair counts with padded per-tile lists, walking the
+    lists `chunk_gaussians` at a time with the transmittance carried over; at most
+    `chunk_elements` (Gaussian x pixel) entries are live at once, and a tile leaves its group as
+    soon as all its pixels have terminated (most of the work in dense maps).
   * The Gaussian's exponent is a quadratic form in tile-local pixel coordinates, so one matmul of
-    a fixed (pixels x 6) basis by (6 x Gaussians) coefficients evaluates it for a whole tile.
-  * A custom autograd Function recomputes the weights in backward instead of storing them, and
-    computes the compositing gradient in closed form (suffix sums), so memory stays per chunk.
+    (Gaussians x 6) coefficients by a fixed (6 x pixels) basis evaluates a whole chunk.
+  * A custom autograd Function computes the compositing gradient in closed form (suffix sums),
+    keeping the forward weights of up to `cache_elements` entries and recomputing the rest, so
+    memory stays bounded; the rest of the chain (pair coefficients, projection) is autograd.
 """
 
 from __future__ import annotations
@@ -60,17 +61,18 @@ class TileLayout:
         return self.n_tx * self.n_ty
 
 
-def _rect_hit(x0, x1, y0, y1, a, b, c, level):
+def _rect_hit(x0, x1, y0, y1, a, b, c, rb_c, rb_a, level):
     """Whether min over [x0,x1] x [y0,y1] of a dx^2 + 2 b dx dy + c dy^2 is <= level.
 
     The quadratic is convex with its minimum at the origin, so over the rectangle the minimum is
     on an edge facing the origin (or 0 when the origin is inside): check the facing x-edge and
     the facing y-edge (a coordinate clamped to 0 stands for "inside that range").
+    rb_c = -b/c and rb_a = -b/a locate the minimum along a vertical and a horizontal line.
     """
     xe = torch.maximum(x0, x1.clamp(max=0.0))
     ye = torch.maximum(y0, y1.clamp(max=0.0))
-    dy = torch.minimum(torch.maximum(-b * xe / c, y0), y1)
-    dx = torch.minimum(torch.maximum(-b * ye / a, x0), x1)
+    dy = torch.minimum(torch.maximum(rb_c * xe, y0), y1)
+    dx = torch.minimum(torch.maximum(rb_a * ye, x0), x1)
     q1 = xe * (a * xe + 2.0 * b * dy) + c * dy * dy
     q2 = dx * (a * dx + 2.0 * b * ye) + c * ye * ye
     return torch.minimum(q1, q2) <= level
@@ -85,9 +87,10 @@ def bin_tiles(proj: Projected, camera: Camera, settings: RenderSettings) -> Tile
     dev = proj.means2d.device
     m = proj.depths.shape[0]
     order = torch.sort(proj.depths.detach(), stable=True).indices
-    # depth-ordered per-Gaussian data: mx, my, a, b, c, level
-    gd = torch.cat([proj.means2d.detach(), proj.conics.detach(), proj.level.unsqueeze(1)],
-                   dim=1)[order]
+    # depth-ordered per-Gaussian data: mx, my, a, b, c, -b/c, -b/a, level
+    con = proj.conics.detach()
+    gd = torch.cat([proj.means2d.detach(), con, -con[:, 1:2] / con[:, 2:3],
+                    -con[:, 1:2] / con[:, 0:1], proj.level.unsqueeze(1)], dim=1)[order]
     mx, my = gd[:, 0], gd[:, 1]
     hx, hy = proj.extent_px[order].unbind(-1)
     tx0 = ((mx - hx).clamp(0, W - 1) / ts).floor().int()
@@ -100,20 +103,22 @@ def bin_tiles(proj: Projected, camera: Camera, settings: RenderSettings) -> Tile
     first = torch.cumsum(n, 0) - n
     ints = torch.stack([tx0, ty0, nx, first.int()], dim=1).index_select(0, rank)
     off = torch.arange(rank.numel(), device=dev, dtype=torch.int32) - ints[:, 3]
-    ptx = ints[:, 0] + off % ints[:, 2]
-    pty = ints[:, 1] + torch.div(off, ints[:, 2], rounding_mode="floor")
+    row = torch.div(off, ints[:, 2], rounding_mode="floor")
+    ptx = ints[:, 0] + (off - row * ints[:, 2])
+    pty = ints[:, 1] + row
 
     # Exact cull: drop a pair when the cut ellipse misses every pixel centre of the tile.
-    mxr, myr, a, b, c, level = gd.index_select(0, rank).unbind(-1)
+    mxr, myr, a, b, c, rb_c, rb_a, level = gd.index_select(0, rank).unbind(-1)
     x0 = (ptx * ts).to(gd.dtype) - mxr
     x1 = torch.clamp(ptx * ts + (ts - 1), max=W - 1).to(gd.dtype) - mxr
     y0 = (pty * ts).to(gd.dtype) - myr
     y1 = torch.clamp(pty * ts + (ts - 1), max=H - 1).to(gd.dtype) - myr
-    hit = _rect_hit(x0, x1, y0, y1, a, b, c, level)
-    rank, tile = rank[hit], (pty * n_tx + ptx)[hit]
+    hit = _rect_hit(x0, x1, y0, y1, a, b, c, rb_c, rb_a, level).nonzero().squeeze(1)
+    rank = rank.index_select(0, hit)
+    tile = (pty * n_tx + ptx).index_select(0, hit)
     # pairs were generated in depth order, so a stable sort by tile keeps depth order per tile
     tile, perm = torch.sort(tile, stable=True)
-    pair_gauss = order[rank[perm]]
+    pair_gauss = order.index_select(0, rank.index_select(0, perm))
     layout = TileLayout(ts, n_tx, n_ty, int(tile.numel()), pair_gauss, tile)
     _plan_groups(layout, settings.chunk_elements, settings.chunk_gaussians)
     return layout
