@@ -159,3 +159,23 @@ def test_render_and_gradients_are_deterministic():
         outs.append((r.rgb.detach(), g.means.grad, g.log_scales.grad, g.colors.grad))
     for a, b in zip(*outs, strict=True):
         assert torch.equal(a, b)
+
+
+def test_a_few_mapping_steps_fit_a_frame():
+    cam = colon_camera(32, 24)
+    truth = random_gaussians(150, cam, dtype=F64, generator=torch.Generator().manual_seed(11))
+    target = render(truth, cam, EYE)
+    start = random_gaussians(150, cam, dtype=F64, generator=torch.Generator().manual_seed(12))
+    field = GaussianField.from_tensors(start.means, start.log_scales, start.logit_opacities,
+                                       start.colors,
+                                       settings=FieldSettings(lr_means_mm=0.1, lr_colors=0.05,
+                                                              lr_log_scales=0.02))
+    losses = []
+    for _ in range(25):
+        field.zero_grad()
+        r = render(field, cam, EYE)
+        loss = (r.rgb - target.rgb).abs().mean() + 0.01 * (r.depth - target.depth).abs().mean()
+        loss.backward()
+        field.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0] and losses[-1] < min(losses[:5])
