@@ -9,3 +9,5 @@ mapping:
   iterations: 8
 decomposition:
   transient_per_frame: 250
+densify:
+  pixel_stride_px: 2     # one new Gaussian per 2×2 pixels: ~4× fewer Gaussians to render

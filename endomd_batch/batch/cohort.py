@@ -16,12 +16,14 @@ from endomd_batch.batch.manifest import (
     resolve_sequences,
     sequence_dir,
 )
+from endomd_batch.batch.stages import run_slam_stage
 from endomd_batch.config import EndoMDConfig, config_to_yaml, load_config
 from endomd_batch.config.loader import deep_merge, parse_set_options
 from endomd_batch.data.ingest import FrameRange, ingest_sequence
 from endomd_batch.errors import ConfigError, EndoMDError
 
 FRAME_STORE_NAME = "frames.h5"
+STAGES = ("ingest", "slam")
 
 
 @dataclass
@@ -84,7 +86,8 @@ def process_sequence(
     entry: SequenceEntry,
     cli_overrides: list[str] = (),
     force: bool = False,
-    progress: Callable[[str, int, int], None] | None = None,
+    progress: Callable[[str, str, int, int], None] | None = None,
+    stages: tuple[str, ...] = STAGES,
 ) -> SequenceOutcome:
     t0 = time.perf_counter()
     outcome = SequenceOutcome(entry.id, ok=False)
@@ -101,10 +104,16 @@ def process_sequence(
             frames=frames,
             sequence_id=entry.id,
             force=force,
-            progress=(lambda d, n: progress(entry.id, d, n)) if progress else None,
+            progress=(lambda d, n: progress(entry.id, "ingest", d, n)) if progress else None,
         )
         outcome.stages["ingest"] = "skipped" if res.skipped else "done"
         write_text_atomic(out / "config.yaml", config_to_yaml(cfg))
+        if "slam" in stages:
+            run_slam_stage(
+                out / FRAME_STORE_NAME, out, cfg,
+                progress=(lambda d, n, log: progress(entry.id, "slam", d, n)) if progress else None,
+            )
+            outcome.stages["slam"] = "done"
         outcome.ok = True
     except EndoMDError as exc:
         outcome.message = str(exc)
@@ -124,8 +133,9 @@ def run_cohort(
     cli_overrides: list[str] = (),
     force: bool = False,
     only: list[str] | None = None,
-    progress: Callable[[str, int, int], None] | None = None,
+    progress: Callable[[str, str, int, int], None] | None = None,
     log: Callable[[str], None] = print,
+    stages: tuple[str, ...] = STAGES,
 ) -> list[SequenceOutcome]:
     synthesize_missing(m, log)
     entries = plan(m)
@@ -135,4 +145,4 @@ def run_cohort(
             raise ConfigError(f"--only names sequences not in the cohort: {', '.join(unknown)}", m.source)
         entries = [e for e in entries if e.id in only]
     Path(m.output_root).mkdir(parents=True, exist_ok=True)
-    return [process_sequence(m, e, cli_overrides, force, progress) for e in entries]
+    return [process_sequence(m, e, cli_overrides, force, progress, stages) for e in entries]

@@ -27,7 +27,7 @@ def process(
     with console.status(f"cohort {m.cohort}") as status:
         outcomes = run_cohort(
             m, list(set_), force=force, only=list(only) or None,
-            progress=lambda sid, d, n: status.update(f"{sid}: ingest {d}/{n}"),
+            progress=lambda sid, stage, d, n: status.update(f"{sid}: {stage} {d}/{n}"),
             log=lambda msg: console.print(msg),
         )
     table = Table(title=f"cohort {m.cohort} → {m.output_root}")

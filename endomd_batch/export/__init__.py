@@ -1,0 +1,1 @@
+"""Writers: arrays in, files out, atomically (TUM trajectories, per-frame logs; PLY in splat)."""

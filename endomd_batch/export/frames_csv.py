@@ -1,0 +1,29 @@
+"""`frames.csv`: one row per processed frame (design §4 plus the path each frame took)."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Iterable
+from pathlib import Path
+
+from endomd_batch.atomic import write_text_atomic
+
+COLUMNS = ("frame", "gate", "rho", "n_valid", "relocalized", "keyframe", "track_ms", "map_ms",
+           "n_static", "path", "mapped")
+
+
+def write_frames_csv(path: str | Path, logs: Iterable) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for lg in logs:
+        w.writerow([lg.frame, int(lg.gate), f"{lg.rho:.4f}", lg.n_valid, int(lg.relocalized),
+                    int(lg.keyframe), f"{lg.track_ms:.1f}", f"{lg.map_ms:.1f}", lg.n_static,
+                    getattr(lg.path, "value", lg.path), int(lg.mapped)])
+    write_text_atomic(path, buf.getvalue())
+
+
+def read_frames_csv(path: str | Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
