@@ -59,7 +59,7 @@ class RenderSettings(BaseModel):
         "the tile size; inf keeps every pixel where alpha >= alpha_min.",
     )
     chunk_elements: int = Field(
-        1 << 17, ge=1024,
+        1 << 18, ge=1024,
         description="PyTorch backend: at most this many (tile pixel x Gaussian) pairs are "
         "evaluated at once; bounds the working memory (about 40 bytes per element).",
     )
