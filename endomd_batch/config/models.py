@@ -199,6 +199,39 @@ class MemorySettings(Section):
         200, ge=0,
         description="The motion prior is extrapolated at most this many frames, then held.",
     )
+    motion_prior_decay: float = Field(
+        0.95, ge=0.0, le=1.0,
+        description="While lost, the prior's per-frame motion is multiplied by this each frame "
+        "(1 = constant velocity): the longer the blind interval, the less the last velocity "
+        "says about it.",
+    )
+    map_search_spacing_mm: float = Field(
+        1.0, gt=0.0,
+        description="Relocalization against the map renders hypotheses along the motion prior's "
+        "path (from the last reliable pose to past the prior) this far apart.",
+    )
+    icp_iterations: int = Field(
+        12, ge=1, le=200,
+        description="Point-to-plane ICP steps aligning a frame's depth with a map render "
+        "(geometry, not colour: the endoscope's light moves with it, so the map's colours seen "
+        "from afar do not match a close-up).",
+    )
+    icp_max_distance_mm: float = Field(
+        2.0, gt=0.0, description="ICP pairs farther apart than this (first step) are ignored."
+    )
+    map_search_max_hypotheses: int = Field(
+        12, ge=1, le=200, description="At most this many map renders per relocalization."
+    )
+    map_search_overshoot: float = Field(
+        1.5, ge=1.0, le=10.0,
+        description="The hypotheses reach at least this multiple of the prior's travel (the "
+        "prior is uncertain in distance far more than in direction).",
+    )
+    map_search_speed_mm: float = Field(
+        0.5, ge=0.0,
+        description="…and at least this speed (mm/frame) times the frames since the last "
+        "reliable pose: endoscopes speed up and slow down while blind (C3VD: up to ≈0.7).",
+    )
 
 
 class MappingSettings(Section):

@@ -24,3 +24,8 @@ def interpolate(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     out = a @ step
     out[:3, 3] = (1 - s) * a[:3, 3] + s * b[:3, 3]
     return out
+
+
+def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
+    """The fraction s of a relative motion (rotation angle and translation both scaled)."""
+    return from_rt(exp_so3(s * log_so3(T[:3, :3])), s * T[:3, 3])

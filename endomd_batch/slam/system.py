@@ -33,12 +33,13 @@ import torch
 
 from endomd_batch.config.models import EndoMDConfig
 from endomd_batch.data.framestore import Frame
-from endomd_batch.geometry.se3 import inv, rotation_angle_deg
+from endomd_batch.geometry.icp import icp_point_to_plane
+from endomd_batch.geometry.se3 import from_rt, inv, rotation_angle_deg
 from endomd_batch.matching.base import Matches, MatchImage
 from endomd_batch.slam.gate import gate
 from endomd_batch.slam.mapper import MapView, StaticMapper
 from endomd_batch.slam.memory import Keyframe, KeyframeBank
-from endomd_batch.slam.motion import interpolate, mean_velocity
+from endomd_batch.slam.motion import interpolate, mean_velocity, scale_motion
 from endomd_batch.slam.tracker import DepthView, TrackResult, track
 from endomd_batch.splat import Camera
 
@@ -137,12 +138,35 @@ class SlamSystem:
     def _gate(self, r: TrackResult) -> bool:
         return r.solved and gate(r.rho, r.n_valid, self.cfg.gate)
 
+    def _lost_for(self) -> int:
+        return 0 if self.lost_since is None else len(self.poses) - self.lost_since
+
+    def _prior_step(self, k: int) -> np.ndarray:
+        """The prior's motion for the k-th frame after the last reliable one (k ≥ 1)."""
+        mem = self.cfg.memory
+        if k > mem.motion_prior_max_frames:
+            return np.eye(4)
+        return scale_motion(self.velocity, mem.motion_prior_decay ** (k - 1))
+
     def _prior_pose(self) -> np.ndarray:
-        last = self.poses[-1]
-        lost_for = 0 if self.lost_since is None else len(self.poses) - self.lost_since
-        if lost_for >= self.cfg.memory.motion_prior_max_frames:
-            return last.copy()
-        return last @ self.velocity
+        return self.poses[-1] @ self._prior_step(self._lost_for() + 1)
+
+    def _prior_path(self) -> list[np.ndarray]:
+        """Map-search hypotheses: poses along the prior's direction of motion from the last
+        reliable pose, out to max(overshoot × the prior's travel, search speed × frames),
+        `map_search_spacing_mm` apart (rotation scaled in proportion)."""
+        mem = self.cfg.memory
+        base_idx = (self.lost_since if self.lost_since is not None else len(self.poses)) - 1
+        base = self.poses[base_idx]
+        n_frames = len(self.poses) - base_idx  # frames from the last reliable one to now
+        v = self.velocity
+        speed = float(np.linalg.norm(v[:3, 3]))
+        if speed < 1e-3:  # no usable direction: move along the viewing axis
+            v, speed = from_rt(np.eye(3), np.array([0.0, 0.0, 1e-3])), 1e-3
+        prior_travel = speed * sum(mem.motion_prior_decay ** k for k in range(n_frames))
+        reach = max(mem.map_search_overshoot * prior_travel, mem.map_search_speed_mm * n_frames)
+        n = int(min(mem.map_search_max_hypotheses, np.ceil(reach / mem.map_search_spacing_mm) + 1))
+        return [base @ scale_motion(v, d / speed) for d in np.linspace(0.0, reach, max(n, 2))]
 
     def _make_keyframe(self, f: Frame, img: MatchImage, pose: np.ndarray) -> Keyframe:
         kf = Keyframe(f.position, pose.copy(), f.rgb, f.depth, f.valid, self.matcher.descriptor(img))
@@ -168,26 +192,37 @@ class SlamSystem:
             torch.cuda.synchronize(self.device)
         return (time.perf_counter() - t0) * 1000.0
 
-    def _relocalize(self, img: MatchImage, dv: DepthView) -> _Candidate | None:
-        """Eq. 4 over retrieved keyframes plus the map rendered at the motion-prior pose."""
+    def _track_map_view(self, pose: np.ndarray, img: MatchImage, dv: DepthView) -> _Candidate:
+        """Render the static map at `pose` and align the frame's depth to the rendered depth
+        (point-to-plane ICP). ρ = ICP inliers / max(overlap, pairs), as for matches."""
+        w2c = torch.from_numpy(inv(pose)).to(self.device, torch.float32)
+        out = self.mapper.render(w2c)
+        depth = out.depth.cpu().numpy().astype(np.float32)
+        valid = (out.alpha.cpu().numpy() > self.cfg.memory.render_min_alpha) & (depth > 0)
+        mem, trk = self.cfg.memory, self.cfg.tracking
+        r = icp_point_to_plane(dv.depth, dv.valid, depth, valid, self.K, np.eye(4),
+                               iterations=mem.icp_iterations, step_px=self.cfg.matching.grid_step_px,
+                               max_dist_mm=mem.icp_max_distance_mm, inlier_mm=trk.inlier_mm)
+        rho = r.n_inliers / max(r.n_overlap, r.n_pairs, 1)
+        res = TrackResult(r.T, rho, r.n_pairs, r.n_inliers, r.n_overlap, r.rmse_mm,
+                          solved=r.n_pairs >= 6)
+        return _Candidate(pose @ r.T, res)
+
+    def _relocalize(self, img: MatchImage, dv: DepthView, search_map: bool) -> _Candidate | None:
+        """Eq. 4 over retrieved keyframes — and, when `search_map`, over views rendered from the
+        static map along the motion prior's path (after a long blind interval the camera has
+        moved on and pre-flush keyframes overlap too little, but the map holds the colon ahead).
+        Each map hypothesis is aligned by depth ICP (see _track_map_view)."""
         desc = self.matcher.descriptor(img)
         cands: list[_Candidate] = []
         for kf in self.bank.retrieve(desc, self.cfg.memory.candidates):
             r = self._track(MatchImage(kf.position, kf.rgb), DepthView(kf.depth, kf.valid), img, dv)
             cands.append(_Candidate(kf.pose @ r.T_cur_to_ref, r))
-        if len(self.mapper.field):
-            prior = self._prior_pose()
-            w2c = torch.from_numpy(inv(prior)).to(self.device, torch.float32)
-            out = self.mapper.render(w2c)
-            rgb = (out.rgb.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
-            depth = out.depth.cpu().numpy().astype(np.float32)
-            valid = (out.alpha.cpu().numpy() > self.cfg.memory.render_min_alpha) & (depth > 0)
-            # a rendered view has no store position: match it uncached (it changes with the map)
-            base = getattr(self.matcher, "matcher", self.matcher)
-            m = base.match(MatchImage(-1, rgb), img)
-            r = track(m, dv, DepthView(depth, valid), self.K, self.cfg.tracking,
-                      self.cfg.matching.grid_step_px, transient_alpha=self.transient_alpha_prev)
-            cands.append(_Candidate(prior @ r.T_cur_to_ref, r))
+        if search_map and len(self.mapper.field):
+            hyps = [self._track_map_view(p, img, dv) for p in self._prior_path()]
+            solved = [c for c in hyps if c.result.solved]
+            if solved:
+                cands.append(max(solved, key=lambda c: c.result.rho))
         good = [c for c in cands if c.result.solved]
         if not good:
             return None
@@ -230,7 +265,10 @@ class SlamSystem:
                 else:
                     cand, path = None, FramePath.LOST
             if cand is None and memory:
-                cand = self._relocalize(img, dv)
+                # search the map only once the view is usable again: the frame tracks reliably
+                # against its predecessor (a blind frame would only waste the renders)
+                clean = self._chain_step(img, dv)
+                cand = self._relocalize(img, dv, search_map=clean)
                 path = FramePath.RELOCALIZED if cand is not None else FramePath.LOST
             if cand is not None:
                 pose, rho, n_valid = cand.pose, cand.result.rho, cand.result.n_valid
@@ -238,8 +276,7 @@ class SlamSystem:
             else:
                 pose, path = self._lost_step(f, img, dv)
                 ok = path is FramePath.REANCHORED
-                rho = self._last_rho
-                n_valid = self._last_n_valid
+                rho, n_valid = self._last_rho, self._last_n_valid
             if path is FramePath.LOST:
                 ok = False
         self.poses.append(pose)
@@ -276,21 +313,25 @@ class SlamSystem:
     _last_rho: float = 0.0
     _last_n_valid: int = 0
 
-    def _lost_step(self, f: Frame, img: MatchImage, dv: DepthView) -> tuple[np.ndarray, FramePath]:
-        """No keyframe and no map view matched: motion prior, and re-anchoring when possible."""
-        prior = self._prior_pose()
+    def _chain_step(self, img: MatchImage, dv: DepthView) -> bool:
+        """Track against the previous frame; extend or reset the chain of mutually reliable
+        frames (the re-anchoring candidates). Returns whether this frame joined the chain."""
         idx = len(self.poses)
         self._last_rho, self._last_n_valid = 0.0, 0
-        if self.prev is not None:
-            r = self._track(self.prev[0], self.prev[1], img, dv)
-            self._last_rho, self._last_n_valid = r.rho, r.n_valid
-            if self._gate(r):
-                if not self.chain:
-                    self.chain = [(idx - 1, np.eye(4))]
-                start_rel = self.chain[-1][1] @ r.T_cur_to_ref
-                self.chain.append((idx, start_rel))
-            else:
-                self.chain = []
+        if self.prev is None:
+            return False
+        r = self._track(self.prev[0], self.prev[1], img, dv)
+        self._last_rho, self._last_n_valid = r.rho, r.n_valid
+        if not self._gate(r):
+            self.chain = []
+            return False
+        if not self.chain:
+            self.chain = [(idx - 1, np.eye(4))]
+        self.chain.append((idx, self.chain[-1][1] @ r.T_cur_to_ref))
+        return True
+
+    def _lost_step(self, f: Frame, img: MatchImage, dv: DepthView) -> tuple[np.ndarray, FramePath]:
+        """Nothing in memory matched: motion prior, or re-anchoring once the chain is long."""
         if len(self.chain) > self.cfg.memory.reanchor_frames:
             # re-anchor: the chain's first frame keeps its motion-prior pose, the rest follow
             # their frame-to-frame motion
@@ -299,12 +340,11 @@ class SlamSystem:
             for k, rel in self.chain[1:-1]:
                 self.poses[k] = anchor @ rel
             pose = anchor @ self.chain[-1][1]
-            # the chain's motion is the best velocity estimate now
             rels = [anchor @ rel for _, rel in self.chain]
             self.recent_reliable.clear()
             self.recent_reliable.extend(rels[-(self.cfg.memory.motion_prior_frames + 1):])
             return pose, FramePath.REANCHORED
-        return prior, FramePath.LOST
+        return self._prior_pose(), FramePath.LOST
 
     def result(self) -> SlamResult:
         return SlamResult(
