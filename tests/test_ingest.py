@@ -168,3 +168,19 @@ def test_atomic_writes_respect_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+
+
+@pytest.mark.parametrize("compression", ["lz4", "gzip", "none"])
+def test_every_chunk_compression_reads_back_identically(tmp_path, compression):
+    seq = write_plane_sequence(tmp_path / "root", n=3, width=160, height=128)
+    ref = tmp_path / "ref.h5"
+    ingest_sequence(seq, ref, SMALL.model_copy(update={"compression": "none"}))
+    out = tmp_path / "s.h5"
+    ingest_sequence(seq, out, SMALL.model_copy(update={"compression": compression}))
+    with FrameStore(ref) as a, FrameStore(out) as b:
+        for i in range(3):
+            fa, fb = a.frame(i), b.frame(i)
+            assert np.array_equal(fa.rgb, fb.rgb) and np.array_equal(fa.depth, fb.depth)
+            assert np.array_equal(fa.valid, fb.valid)
+    with h5py.File(out) as f:
+        assert (f["rgb"].compression == "gzip") == (compression == "gzip")

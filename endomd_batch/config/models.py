@@ -55,9 +55,12 @@ class IngestSettings(Section):
     depth_max_mm: float = Field(
         100.0, gt=0.0, description="C3VD depth encoding range: value/65535 · depth_max_mm."
     )
-    compression_level: int = Field(
-        1, ge=0, le=9, description="gzip level of the frame store's chunks (0 = uncompressed)."
+    compression: Literal["lz4", "gzip", "none"] = Field(
+        "lz4",
+        description="Chunk compression of the frame store: lz4 (fast; HDF5 filter 32004, readable "
+        "with hdf5plugin), gzip (any HDF5 reader, ~20× slower to write) or none.",
     )
+    compression_level: int = Field(1, ge=1, le=9, description="gzip level (compression: gzip).")
     workers: int = Field(
         0, ge=0, le=256, description="Decode threads (0 = one per CPU core)."
     )

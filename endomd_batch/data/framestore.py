@@ -1,8 +1,8 @@
 """HDF5 frame store: one file per sequence, written once by ingest, read-only afterwards.
 
 Layout (schema version 1):
-  /rgb          uint8   (N, H, W, 3)  one chunk per frame, gzip
-  /depth        float32 (N, H, W)     z-depth in mm, 0 where invalid; chunk per frame, shuffle+gzip
+  /rgb          uint8   (N, H, W, 3)  one chunk per frame, LZ4 (or gzip / none)
+  /depth        float32 (N, H, W)     z-depth in mm, 0 where invalid; chunk per frame, shuffle+LZ4
   /valid        uint8   (N, H, W)     1 where depth is valid
   /K            float64 (3, 3)        pinhole intrinsics at (W, H); pixel centres at integers
   /frame_index  int64   (N,)          original frame index in the source sequence
@@ -15,6 +15,7 @@ Layout (schema version 1):
 from __future__ import annotations
 
 import json
+import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,41 +41,68 @@ class Frame:
     valid: np.ndarray  # (H, W) bool
 
 
-def encode_chunk(arr: np.ndarray, level: int, shuffle: bool) -> bytes:
-    """Bytes of one chunk as HDF5's shuffle → deflate pipeline stores them.
+def encode_chunk(arr: np.ndarray, compression: str, level: int, shuffle: bool) -> bytes:
+    """Bytes of one chunk exactly as HDF5's filter pipeline (shuffle → lz4 | deflate) stores them.
 
-    Doing this in worker threads (zlib releases the GIL) and writing with write_direct_chunk
-    keeps compression off the single writing thread.
+    Doing this in worker threads (lz4 and zlib release the GIL) and writing with
+    write_direct_chunk keeps compression off the single writing thread.
     """
     raw = np.ascontiguousarray(arr)
-    data = raw.view(np.uint8).reshape(-1, raw.itemsize).T.tobytes() if shuffle and raw.itemsize > 1 else raw.tobytes()
-    return zlib.compress(data, level) if level > 0 else data
+    if shuffle and raw.itemsize > 1 and compression != "none":
+        data = raw.view(np.uint8).reshape(-1, raw.itemsize).T.tobytes()
+    else:
+        data = raw.tobytes()
+    if compression == "gzip":
+        return zlib.compress(data, level)
+    if compression == "lz4":
+        import lz4.block
+
+        # HDF5 LZ4 filter (32004) layout: total size (u64 BE), block size (u32 BE), then per
+        # block its compressed size (u32 BE) and bytes; a block that does not shrink is stored raw
+        comp = lz4.block.compress(data, store_size=False)
+        if len(comp) >= len(data):
+            comp = data
+        return struct.pack(">QII", len(data), len(data), len(comp)) + comp
+    return data
+
+
+def _filters(compression: str, level: int) -> dict:
+    if compression == "gzip":
+        return {"compression": "gzip", "compression_opts": level}
+    if compression == "lz4":
+        import hdf5plugin
+
+        return dict(hdf5plugin.LZ4(nbytes=0))
+    return {}
 
 
 class FrameStoreWriter:
     """Creates the datasets of a store and writes frames in order via direct chunk writes."""
 
-    def __init__(self, path: Path, n_frames: int, width: int, height: int, level: int):
+    def __init__(self, path: Path, n_frames: int, width: int, height: int, compression: str,
+                 level: int):
         self.f = h5py.File(path, "w", libver=("v110", "latest"))
+        self.compression = compression
         self.level = level
         self.n = n_frames
-        comp = {"compression": "gzip", "compression_opts": level} if level > 0 else {}
+        comp = _filters(compression, level)
         self.rgb = self.f.create_dataset(
             "rgb", (n_frames, height, width, 3), np.uint8, chunks=(1, height, width, 3), **comp
         )
         self.depth = self.f.create_dataset(
             "depth", (n_frames, height, width), np.float32, chunks=(1, height, width),
-            shuffle=level > 0, **comp,
+            shuffle=compression != "none", **comp,
         )
         self.valid = self.f.create_dataset(
             "valid", (n_frames, height, width), np.uint8, chunks=(1, height, width), **comp
         )
 
     def encode(self, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> tuple[bytes, ...]:
+        c, lv = self.compression, self.level
         return (
-            encode_chunk(rgb, self.level, False),
-            encode_chunk(depth.astype(np.float32), self.level, True),
-            encode_chunk(valid.astype(np.uint8), self.level, False),
+            encode_chunk(rgb, c, lv, False),
+            encode_chunk(depth.astype(np.float32), c, lv, True),
+            encode_chunk(valid.astype(np.uint8), c, lv, False),
         )
 
     def write_encoded(self, position: int, chunks: tuple[bytes, ...]) -> None:
@@ -105,6 +133,8 @@ class FrameStore:
     """Read-only access to a frame store."""
 
     def __init__(self, path: str | Path):
+        import hdf5plugin  # noqa: F401  (registers the LZ4 filter the store's chunks use)
+
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError("frame store not found", self.path)

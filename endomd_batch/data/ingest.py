@@ -206,7 +206,7 @@ def ingest_sequence(
         content.update(files.pose_path.read_bytes())
     with atomic_path(store_path) as tmp:
         writer = FrameStoreWriter(tmp, len(positions), pinhole.width, pinhole.height,
-                                  settings.compression_level)
+                                  settings.compression, settings.compression_level)
         writer_holder.append(writer)
         try:
             with ThreadPoolExecutor(max_workers=workers) as pool:

@@ -98,11 +98,15 @@ class RemapTables:
 
     pinhole: Pinhole
     source_size: tuple[int, int]  # (width, height) of the source frames
-    rgb_prescale: float  # source RGB is area-resized by this before the bilinear remap
+    rgb_prescale: float  # source RGB is reduced by this (pyrDown, a power of 2) before the remap
     rgb_map_x: np.ndarray  # float32 (H, W): coordinates in the pre-scaled source
     rgb_map_y: np.ndarray
-    depth_index: np.ndarray  # intp (H·W, 4): flat source indices of the 4 neighbours
-    depth_weight: np.ndarray  # float32 (H·W, 4): bilinear weights
+    depth_map_x: np.ndarray  # float32 (H, W): source coordinates (bilinear sampling)
+    depth_map_y: np.ndarray
+    depth_floor_x: np.ndarray  # float32 (H, W): integer-valued top-left neighbour
+    depth_floor_y: np.ndarray
+    depth_round_x: np.ndarray  # float32 (H, W): integer-valued nearest sample
+    depth_round_y: np.ndarray
     inside: np.ndarray  # bool (H, W): target pixels whose source lies in the valid region
 
 
@@ -116,44 +120,46 @@ def build_remap(
     inside = _inside(omni, su, sv, ok, valid_src, margin=0.0)
     su = np.where(ok, su, -1.0)
     sv = np.where(ok, sv, -1.0)
-    # Pre-scale the source so that, near the centre where the omni image is sampled most
-    # densely, one source pixel ≈ one target pixel: area averaging then removes the aliasing a
-    # plain bilinear remap of a 2–3× larger image would have.
-    prescale = float(min(1.0, pinhole.fx / omni.a0))
-    # pixel-area convention: x' = (x + 0.5)·s − 0.5
-    map_x = ((su + 0.5) * prescale - 0.5).astype(np.float32)
-    map_y = ((sv + 0.5) * prescale - 0.5).astype(np.float32)
-    x0 = np.floor(su)
-    y0 = np.floor(sv)
-    fx = (su - x0).astype(np.float32)
-    fy = (sv - y0).astype(np.float32)
+    # Halve the source (Gaussian pyramid) while it stays at least as dense as the target near
+    # the centre, where the omni image is sampled most densely: the low-pass removes the
+    # aliasing a plain bilinear remap of a 2–3× larger image would have, and is cheap.
+    levels = int(np.floor(np.log2(max(omni.a0 / pinhole.fx, 1.0))))
+    prescale = 0.5**levels
+    # cv2.pyrDown keeps source pixel 2x at x: coordinates simply scale
+    map_x = (su * prescale).astype(np.float32)
+    map_y = (sv * prescale).astype(np.float32)
     W, H = omni.width, omni.height
-    xs = np.clip(np.stack([x0, x0 + 1, x0, x0 + 1], -1), 0, W - 1).astype(np.intp)
-    ys = np.clip(np.stack([y0, y0, y0 + 1, y0 + 1], -1), 0, H - 1).astype(np.intp)
-    weight = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    f32 = np.float32
     return RemapTables(
         pinhole=pinhole,
         source_size=(W, H),
         rgb_prescale=prescale,
         rgb_map_x=map_x,
         rgb_map_y=map_y,
-        depth_index=(ys * W + xs).reshape(-1, 4),
-        depth_weight=weight.reshape(-1, 4).astype(np.float32),
+        depth_map_x=su.astype(f32),
+        depth_map_y=sv.astype(f32),
+        depth_floor_x=np.clip(np.floor(su), -1, W - 1).astype(f32),
+        depth_floor_y=np.clip(np.floor(sv), -1, H - 1).astype(f32),
+        depth_round_x=np.clip(np.rint(su), -1, W - 1).astype(f32),
+        depth_round_y=np.clip(np.rint(sv), -1, H - 1).astype(f32),
         inside=inside,
     )
 
 
 def remap_rgb(rgb: np.ndarray, tables: RemapTables) -> np.ndarray:
     src = rgb
-    if tables.rgb_prescale < 1.0:
-        W, H = tables.source_size
-        size = (max(1, round(W * tables.rgb_prescale)), max(1, round(H * tables.rgb_prescale)))
-        src = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+    s = tables.rgb_prescale
+    while s < 1.0:
+        src = cv2.pyrDown(src)
+        s *= 2.0
     out = cv2.remap(
         src, tables.rgb_map_x, tables.rgb_map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
     )
     out[~tables.inside] = 0
     return out
+
+
+_KERNEL_2X2 = np.ones((2, 2), np.uint8)
 
 
 def remap_depth(
@@ -162,27 +168,35 @@ def remap_depth(
     """Undistort z-depth without blending across depth edges.
 
     Where all 4 source neighbours are valid and agree within `edge_rel_tol` (relative to the
-    nearest one), bilinear interpolation; otherwise the valid neighbour with the largest weight
-    (nearest); no valid neighbour → invalid.
+    smallest), bilinear interpolation; otherwise the nearest sample if it is valid; else
+    invalid. The 2×2 minimum, maximum and all-valid test come from one erode/dilate of the
+    source (anchor top-left) sampled at the top-left neighbour; all sampling is cv2.remap
+    (nearest on integer coordinates is exact; bilinear weights are OpenCV's 1/32-px ones).
     """
-    H, W = tables.pinhole.height, tables.pinhole.width
-    flat_d = depth_mm.reshape(-1)
-    flat_v = valid.reshape(-1)
-    d4 = flat_d[tables.depth_index]
-    v4 = flat_v[tables.depth_index]
-    w4 = tables.depth_weight
-    all_valid = v4.all(axis=1)
-    dmin = np.where(v4, d4, np.inf).min(axis=1)
-    dmax = np.where(v4, d4, -np.inf).max(axis=1)
-    smooth = all_valid & ((dmax - dmin) <= edge_rel_tol * dmin)
-    bilinear = (d4 * w4).sum(axis=1)
-    nearest_k = np.argmax(np.where(v4, w4, -1.0), axis=1)
-    nearest = np.take_along_axis(d4, nearest_k[:, None], axis=1)[:, 0]
-    any_valid = v4.any(axis=1)
-    out = np.where(smooth, bilinear, np.where(any_valid, nearest, 0.0)).astype(np.float32)
-    ok = any_valid & tables.inside.reshape(-1)
+    t = tables
+    z = np.ascontiguousarray(depth_mm, dtype=np.float32)
+    v8 = valid.astype(np.uint8)
+    anchor = (0, 0)
+    zmin = cv2.erode(np.where(valid, z, np.float32(np.inf)), _KERNEL_2X2, anchor=anchor,
+                     borderType=cv2.BORDER_REPLICATE)
+    zmax = cv2.dilate(z, _KERNEL_2X2, anchor=anchor, borderType=cv2.BORDER_REPLICATE)
+    all_valid = cv2.erode(v8, _KERNEL_2X2, anchor=anchor, borderType=cv2.BORDER_REPLICATE)
+
+    def at(img, mx, my, interp):
+        return cv2.remap(img, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    nn = cv2.INTER_NEAREST
+    lo = at(zmin, t.depth_floor_x, t.depth_floor_y, nn)
+    hi = at(zmax, t.depth_floor_x, t.depth_floor_y, nn)
+    smooth = (at(all_valid, t.depth_floor_x, t.depth_floor_y, nn) > 0) & (
+        (hi - lo) <= np.float32(edge_rel_tol) * lo)
+    bilinear = at(z, t.depth_map_x, t.depth_map_y, cv2.INTER_LINEAR)
+    near_ok = at(v8, t.depth_round_x, t.depth_round_y, nn) > 0
+    nearest = at(z, t.depth_round_x, t.depth_round_y, nn)
+    ok = (smooth | near_ok) & t.inside
+    out = np.where(smooth, bilinear, nearest)
     out[~ok] = 0.0
-    return out.reshape(H, W), ok.reshape(H, W)
+    return out.astype(np.float32, copy=False), ok
 
 
 def corner_mask(rgb_samples: list[np.ndarray], threshold: int) -> np.ndarray:
