@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import typer
@@ -23,6 +24,9 @@ def _register() -> None:
 
 
 def main() -> None:
+    # Before torch loads: OpenMP's default spin-waiting makes every render many times slower
+    # when the machine has other work (measured ~100× on 2 shared cores); a user's setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     _register()
     try:
         # with standalone_mode=False click returns a typer.Exit's code instead of exiting
