@@ -13,6 +13,10 @@ the pose error there, and s/frame of tracking and mapping.
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: no spin-waiting on shared cores
+
 import argparse
 import csv
 import tempfile
