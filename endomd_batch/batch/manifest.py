@@ -10,10 +10,9 @@ import re
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from endomd_batch.config.loader import _format_validation_error
+from endomd_batch.config.loader import _format_validation_error, read_yaml_mapping
 from endomd_batch.data.summary import find_summary_sheet, read_summary_sheet
 from endomd_batch.errors import ConfigError, InputError
 
@@ -116,20 +115,7 @@ class Manifest(_Model):
 
 def load_manifest(path: str | Path) -> Manifest:
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError("manifest not found", path) from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read manifest ({exc.strerror})", path) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}: " if mark is not None else ""
-        raise ConfigError(f"{where}malformed YAML ({getattr(exc, 'problem', None) or exc})", path) from None
-    if not isinstance(data, dict):
-        raise ConfigError("a manifest must be a mapping (cohort, dataset_root, ...)", path)
+    data = read_yaml_mapping(path, "manifest")
     try:
         m = Manifest.model_validate(data)
     except ValidationError as exc:

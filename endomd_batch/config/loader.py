@@ -16,25 +16,29 @@ from endomd_batch.errors import ConfigError
 _MAX_EXTENDS_DEPTH = 16
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml_mapping(path: Path, what: str = "config file") -> dict[str, Any]:
+    """A YAML file holding a mapping (safe_load); every failure is a one-line ConfigError."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError("config file not found", path) from None
+        raise ConfigError(f"{what} not found", path) from None
     except OSError as exc:
-        raise ConfigError(f"cannot read config ({exc.strerror})", path) from None
+        raise ConfigError(f"cannot read {what} ({exc.strerror})", path) from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}: " if mark is not None else ""
-        problem = getattr(exc, "problem", None) or "malformed YAML"
-        raise ConfigError(f"{where}{problem}", path) from None
+        problem = getattr(exc, "problem", None) or "?"
+        raise ConfigError(f"{where}malformed YAML ({problem})", path) from None
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError("a config file must hold a mapping of sections", path)
+        raise ConfigError(f"a {what} must hold a mapping", path)
     return data
+
+
+_read_yaml = read_yaml_mapping
 
 
 def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
