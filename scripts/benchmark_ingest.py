@@ -84,7 +84,7 @@ def main() -> None:
     t.add_row(f"bare PNG+TIFF decode, {workers} threads", f"{best['bareN']:.1f}", "1.00")
     t.add_row(f"ingest ({workers} threads)", f"{best['ingest']:.1f}",
               f"{best['ingest'] / best['bareN']:.2f}")
-    Console().print(t)
+    Console(width=200).print(t)
     print(f"store size: {size_mb:.1f} MB ({size_mb / len(pairs):.2f} MB/frame)")
 
 

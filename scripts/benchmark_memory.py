@@ -92,7 +92,7 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--only", action="append", default=None, help="sequence names to run")
     args = ap.parse_args()
-    console = Console()
+    console = Console(width=200)
     results: dict[tuple[str, bool], dict] = {}
     specs = [s for s in SEQUENCES if args.only is None or s["name"] in args.only]
     for spec_kw in specs:
