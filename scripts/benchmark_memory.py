@@ -65,7 +65,7 @@ def evaluate(out: Path, store: Path, labels: list[int]) -> dict:
     flush = np.array(labels, bool)[: len(gate)]
     err = position_errors_mm(est, gt)
     recov, recov_err = [], []
-    for a, b in flush_intervals(labels):
+    for _, b in flush_intervals(labels):
         after = [i for i in range(b, len(gate)) if gate[i]]
         if after:
             recov.append(after[0] - b)

@@ -13,14 +13,7 @@ from endomd_batch.splat.testing import colon_camera, composite_reference, random
 F64 = torch.float64
 EYE = torch.eye(4, dtype=F64)
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny scenes: one intra-op thread (faster, and immune to OpenMP oversubscription when the
-    machine is shared)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 
