@@ -9,6 +9,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from endomd_batch.atomic import write_text_atomic
 from endomd_batch.config import EndoMDConfig, config_to_yaml
 from endomd_batch.data.framestore import FrameStore
@@ -42,8 +44,6 @@ def write_slam_outputs(out_dir: Path, store: FrameStore, result: SlamResult,
     out_dir.mkdir(parents=True, exist_ok=True)
     write_tum(out_dir / "trajectory.txt", result.frame_index, result.poses)
     if store.poses_gt is not None:
-        import numpy as np
-
         # ground truth expressed in the estimate's world frame convention (first camera = origin)
         gt = np.linalg.inv(store.poses_gt[0]) @ store.poses_gt
         write_tum(out_dir / "trajectory_gt.txt", store.frame_index, gt)

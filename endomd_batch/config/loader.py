@@ -38,8 +38,6 @@ def read_yaml_mapping(path: Path, what: str = "config file") -> dict[str, Any]:
     return data
 
 
-_read_yaml = read_yaml_mapping
-
 
 def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
     """Recursive dict merge: mappings merge key by key, everything else replaces."""
@@ -58,7 +56,7 @@ def _resolve_file(path: Path, depth: int = 0, chain: tuple[Path, ...] = ()) -> d
         raise ConfigError("circular 'extends:' chain", path)
     if depth > _MAX_EXTENDS_DEPTH:
         raise ConfigError("'extends:' chain too deep", path)
-    data = _read_yaml(path)
+    data = read_yaml_mapping(path)
     parents = data.pop("extends", None)
     if parents is None:
         return data

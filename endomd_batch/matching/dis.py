@@ -35,6 +35,7 @@ class DISMatcher:
     descriptor_bins: int = 8
     name: str = "dis"
     _dis: object = field(default=None, init=False, repr=False)
+    _clahe: object = field(default=None, init=False, repr=False)
 
     def settings_dict(self) -> dict:
         return {
@@ -50,9 +51,10 @@ class DISMatcher:
 
     def _grey(self, rgb: np.ndarray) -> np.ndarray:
         g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        clahe = cv2.createCLAHE(clipLimit=self.clahe_clip,
-                                tileGridSize=(self.clahe_tiles, self.clahe_tiles))
-        return clahe.apply(g)
+        if self._clahe is None:  # built once: every frame is matched twice or more
+            self._clahe = cv2.createCLAHE(clipLimit=self.clahe_clip,
+                                          tileGridSize=(self.clahe_tiles, self.clahe_tiles))
+        return self._clahe.apply(g)
 
     def _flow(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         if self._dis is None:
