@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from endomd_batch.batch.stages import run_slam_stage
+from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.data.ingest import ingest_sequence

@@ -16,7 +16,7 @@ from endomd_batch.batch.manifest import (
     resolve_sequences,
     sequence_dir,
 )
-from endomd_batch.batch.stages import run_slam_stage
+from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import EndoMDConfig, config_to_yaml, load_config
 from endomd_batch.config.loader import deep_merge, parse_set_options
 from endomd_batch.data.ingest import FrameRange, ingest_sequence

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from endomd_batch.batch.stages import run_slam_stage
+from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.cli.app import app
 from endomd_batch.config import load_config
 

@@ -1,4 +1,7 @@
-"""Stage functions: files in, files out. The SLAM itself never touches the file system."""
+"""The SLAM stage: a frame store in, trajectory, per-frame log and maps out.
+
+The SLAM itself never touches the file system; this module reads its input and writes its outputs
+(atomically)."""
 
 from __future__ import annotations
 
