@@ -10,6 +10,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from endomd_batch.evaluate.settings import EvaluationSettings
 from endomd_batch.splat.settings import (
     DensifySettings,
     FieldSettings,
@@ -288,6 +289,7 @@ class EndoMDConfig(Section):
     field: FieldSettings = Field(default_factory=FieldSettings)
     densify: DensifySettings = Field(default_factory=DensifySettings)
     prune: PruneSettings = Field(default_factory=PruneSettings)
+    evaluation: EvaluationSettings = Field(default_factory=EvaluationSettings)
 
     @model_validator(mode="after")
     def _device_name(self) -> EndoMDConfig:
