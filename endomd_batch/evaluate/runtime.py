@@ -1,0 +1,40 @@
+"""Runtime figures of a run, from the per-frame timings the SLAM loop logged in frames.csv."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _floats(rows: list[dict[str, str]], key: str) -> np.ndarray:
+    return np.asarray([float(r[key]) for r in rows], np.float64)
+
+
+def runtime_metrics(rows: list[dict[str, str]]) -> dict:
+    """Tracking and mapping s/frame (mean over processed frames) and the throughput they allow.
+
+    track_ms/map_ms are wall-clock times measured by the SLAM loop per frame on the run's device
+    (the mapper synchronises CUDA before reading its timer); frames the gate kept out of mapping
+    have map_ms = 0 and count in the mean, so s/frame is what a whole sequence costs per frame.
+    """
+    if not rows:
+        return {"available": False, "reason": "frames.csv has no frames"}
+    track = _floats(rows, "track_ms") / 1000.0
+    mapping = _floats(rows, "map_ms") / 1000.0
+    mapped = np.asarray([r.get("mapped", "1") == "1" for r in rows])
+    total = track + mapping
+    return {
+        "available": True,
+        "n_frames": len(rows),
+        "tracking_s_per_frame": float(track.mean()),
+        "mapping_s_per_frame": float(mapping.mean()),
+        "mapping_s_per_mapped_frame": float(mapping[mapped].mean()) if mapped.any() else None,
+        "total_s_per_frame": float(total.mean()),
+        "fps": float(1.0 / total.mean()) if total.mean() > 0 else None,
+        "slam_seconds": float(total.sum()),
+        "peak_memory_mb": None,
+        "peak_memory_note": "not recorded: the SLAM stage logs no memory figure "
+        "(scripts/benchmark_speed.py measures it)",
+        "source": "frames.csv track_ms/map_ms: per-frame wall clock measured inside the SLAM "
+        "loop on the run's device (mapping timer after torch.cuda.synchronize on CUDA); "
+        "excludes ingest, matching-cache I/O and export",
+    }
