@@ -11,6 +11,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from endomd_batch.evaluate.settings import EvaluationSettings
+from endomd_batch.export.settings import ExportSettings
 from endomd_batch.splat.settings import (
     DensifySettings,
     FieldSettings,
@@ -290,6 +291,7 @@ class EndoMDConfig(Section):
     densify: DensifySettings = Field(default_factory=DensifySettings)
     prune: PruneSettings = Field(default_factory=PruneSettings)
     evaluation: EvaluationSettings = Field(default_factory=EvaluationSettings)
+    export: ExportSettings = Field(default_factory=ExportSettings)
 
     @model_validator(mode="after")
     def _device_name(self) -> EndoMDConfig:
