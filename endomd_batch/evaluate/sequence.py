@@ -12,7 +12,12 @@ import numpy as np
 
 from endomd_batch.atomic import write_text_atomic
 from endomd_batch.config import EndoMDConfig, load_config
+from endomd_batch.data.framestore import FrameStore
 from endomd_batch.errors import InputError
+from endomd_batch.evaluate.groundtruth import GroundTruth, default_gt_dir, load_groundtruth
+from endomd_batch.evaluate.image import mask_scores, psnr, ssim, ssim_description
+from endomd_batch.evaluate.lpips import lpips_metric
+from endomd_batch.evaluate.renders import StaticRenderer, TransientOutputs
 from endomd_batch.evaluate.runtime import runtime_metrics
 from endomd_batch.evaluate.trajectory import associate, ate, rpe
 from endomd_batch.export.frames_csv import read_frames_csv
@@ -67,9 +72,157 @@ def trajectory_metrics(out_dir: Path) -> dict:
     }
 
 
+def _mean(xs: list) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else None
+
+
+def gate_metrics(rows: list[dict[str, str]], gt: GroundTruth | None) -> dict:
+    """Gate closed (g_t = 0) as a detector of flushed frames (labels.csv `flush`)."""
+    if gt is None or not gt.labels:
+        return _unavailable("no labels.csv in the ground truth")
+    rows = [r for r in rows if int(r["frame"]) in gt.labels]
+    if not rows:
+        return _unavailable("labels.csv names none of the processed frames")
+    closed = np.asarray([r["gate"] == "0" for r in rows])
+    flush = np.asarray([gt.labels[int(r["frame"])].get("flush", 0.0) > 0.5 for r in rows])
+    tp = int(np.sum(closed & flush))
+    return {
+        "available": True,
+        "definition": "positive = gate closed (frames.csv gate = 0); truth = labels.csv flush = 1",
+        "n_frames": len(rows),
+        "n_flush": int(flush.sum()),
+        "n_closed": int(closed.sum()),
+        "precision": tp / int(closed.sum()) if closed.any() else None,
+        "recall": tp / int(flush.sum()) if flush.any() else None,
+        "open_on_clean": float(np.mean(~closed[~flush])) if (~flush).any() else None,
+    }
+
+
+def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
+                  gt: GroundTruth | None, rows: list[dict[str, str]]) -> tuple[dict, dict]:
+    """PSNR / SSIM / LPIPS, depth RMSE and transient-mask scores over the processed frames."""
+    ev = cfg.evaluation
+    ply = out_dir / "static_gaussians.ply"
+    if not ply.is_file():
+        reason = "no static_gaussians.ply"
+        return _unavailable(reason), _unavailable(reason)
+    ts, P = read_tum(out_dir / "trajectory.txt")
+    pose_of = {int(round(t)): T for t, T in zip(ts, P)}
+    pos_of = {int(i): p for p, i in enumerate(store.frame_index)}
+    frames = [int(r["frame"]) for r in rows][:: ev.render_stride_frames]
+    frames = [i for i in frames if i in pose_of and i in pos_of]
+    if not frames:
+        reason = "no processed frame has both a pose and a frame in the store"
+        return _unavailable(reason), _unavailable(reason)
+    renderer = StaticRenderer(ply, store.K, store.width, store.height, cfg)
+    tr = TransientOutputs(out_dir)
+    lp = lpips_metric(ev.lpips_weights, renderer.device)
+    win, sig = ev.ssim_window_px, ev.ssim_sigma_px
+    flush_of = (lambda i: gt.labels.get(i, {}).get("flush", 0.0) > 0.5) if gt and gt.labels \
+        else (lambda i: False)
+    pf: dict[str, list] = {k: [] for k in (
+        "frame", "psnr_db", "ssim", "lpips", "depth_rmse_mm", "static_coverage",
+        "clean_psnr_db", "clean_ssim", "clean_lpips", "mask_iou")}
+    sq_sum, n_valid, n_composite = 0.0, 0, 0
+    masks = {"all": [[], []], "no_flush": [[], []]}
+    try:
+        for i in frames:
+            f = store.frame(pos_of[i])
+            obs = f.rgb.astype(np.float32) / 255.0
+            r = renderer(pose_of[i])
+            comp = tr.composite(i, r.rgb)
+            if comp is not None and comp.shape != obs.shape:
+                raise InputError(f"transient render of frame {i} is {comp.shape[1]}x"
+                                 f"{comp.shape[0]}, the frames are {store.width}x{store.height}",
+                                 tr.h5_path)
+            n_composite += comp is not None
+            comp = r.rgb if comp is None else comp
+            pf["frame"].append(i)
+            pf["psnr_db"].append(psnr(comp, obs))
+            pf["ssim"].append(ssim(comp, obs, 1.0, win, sig))
+            pf["lpips"].append(lp(comp, obs) if lp else None)
+            d2 = (r.depth[f.valid] - f.depth[f.valid]).astype(np.float64) ** 2
+            sq_sum += float(d2.sum())
+            n_valid += int(d2.size)
+            pf["depth_rmse_mm"].append(float(np.sqrt(d2.mean())) if d2.size else None)
+            pf["static_coverage"].append(float(np.mean(r.alpha > 0.5)))
+            clean = gt.clean(i) if gt is not None and gt.has("clean") else None
+            if clean is not None:
+                c = clean.astype(np.float32) / 255.0
+                pf["clean_psnr_db"].append(psnr(r.rgb, c))
+                pf["clean_ssim"].append(ssim(r.rgb, c, 1.0, win, sig))
+                pf["clean_lpips"].append(lp(r.rgb, c) if lp else None)
+            else:
+                for k in ("clean_psnr_db", "clean_ssim", "clean_lpips"):
+                    pf[k].append(None)
+            alpha = tr.alpha(i)
+            truth = gt.transient(i) if gt is not None and gt.has("transient") else None
+            if alpha is not None and truth is not None:
+                if alpha.shape != truth.shape:
+                    raise InputError(f"transient alpha of frame {i} is {alpha.shape[1]}x"
+                                     f"{alpha.shape[0]}, the frames are {store.width}x"
+                                     f"{store.height}", tr.exr_dir)
+                pred = alpha >= ev.mask_threshold
+                pf["mask_iou"].append(mask_scores(pred, truth)["iou"])
+                subsets = ("all",) if flush_of(i) else ("all", "no_flush")
+                for k in subsets:
+                    masks[k][0].append(pred)
+                    masks[k][1].append(truth)
+            else:
+                pf["mask_iou"].append(None)
+    finally:
+        tr.close()
+    lp_note = lp.description if lp else lpips_metric.unavailable_reason(ev.lpips_weights)
+    has_clean = any(v is not None for v in pf["clean_psnr_db"])
+    images = {
+        "available": True,
+        "n_frames": len(frames),
+        "render_stride_frames": ev.render_stride_frames,
+        "ssim_definition": ssim_description(win, sig),
+        "psnr_definition": "10 log10(1 / MSE) over all pixels and channels, images in [0, 1]; "
+        "mean over frames",
+        "lpips": lp_note,
+        "composite_source": (
+            f"transient_renders.h5 ({n_composite} of {len(frames)} frames) "
+            "+ static render" if n_composite else
+            "static render only: the run exported no transient field (composite = static)"),
+        "composite_vs_observed": {
+            "psnr_db": _mean(pf["psnr_db"]), "ssim": _mean(pf["ssim"]),
+            "lpips": _mean(pf["lpips"]),
+        },
+        "static_vs_clean": {
+            "available": True, "psnr_db": _mean(pf["clean_psnr_db"]),
+            "ssim": _mean(pf["clean_ssim"]), "lpips": _mean(pf["clean_lpips"]),
+        } if has_clean else _unavailable("no clean ground-truth frames"),
+        "depth_rmse_mm": float(np.sqrt(sq_sum / n_valid)) if n_valid else None,
+        "depth_definition": "sqrt(mean((D_static - D)^2)) over every valid observed depth pixel "
+        "of the evaluated frames (pooled); static render at the estimated poses, 0 where empty",
+        "static_coverage": _mean(pf["static_coverage"]),
+        "per_frame": pf,
+    }
+    if not tr.has_alpha:
+        transient = _unavailable("the run exported no transient field (transient/*.exr)")
+    elif gt is None or not gt.has("transient"):
+        transient = _unavailable("no ground-truth transient masks")
+    elif not masks["all"][0]:
+        transient = _unavailable("no frame has both an exported alpha and a ground-truth mask")
+    else:
+        transient = {"available": True, "threshold": ev.mask_threshold,
+                     "pooling": "pixels of all evaluated frames pooled"}
+        for k, (pred, truth) in masks.items():
+            transient[k] = ({"n_frames": len(pred), **mask_scores(np.stack(pred), np.stack(truth))}
+                            if pred else _unavailable("no frames"))
+    return images, transient
+
+
 def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
-                      gt_dir: Path | None = None) -> dict:
-    """Evaluate one sequence output folder; writes and returns its metrics.json content."""
+                      gt_dir: Path | None = None, *, store_path: Path | None = None) -> dict:
+    """Evaluate one sequence output folder; writes and returns its metrics.json content.
+
+    The frame store is `<out_dir>/frames.h5` unless `store_path` names another; ground truth is
+    `gt_dir`, else `<dataset_root>/groundtruth/<id>` beside the store's source, when present.
+    """
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         raise InputError("sequence output folder not found", out_dir)
@@ -81,8 +234,22 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
     metrics = {
         "schema_version": SCHEMA_VERSION,
         "sequence": out_dir.name,
+        "ablation": {"memory": cfg.memory.enabled, "decomposition": cfg.decomposition.enabled},
         "trajectory": trajectory_metrics(out_dir),
-        "runtime": runtime_metrics(rows),
     }
+    store_path = Path(store_path) if store_path is not None else out_dir / "frames.h5"
+    gt = None
+    if store_path.is_file():
+        with FrameStore(store_path) as store:
+            gt_dir = gt_dir if gt_dir is not None else default_gt_dir(store.attrs, out_dir.name)
+            gt = load_groundtruth(gt_dir, store) if gt_dir is not None else None
+            metrics["images"], metrics["transient_masks"] = image_metrics(
+                out_dir, store, cfg, gt, rows)
+    else:
+        reason = f"no frame store at {store_path}"
+        metrics["images"] = metrics["transient_masks"] = _unavailable(reason)
+    metrics["ground_truth"] = str(gt.root) if gt is not None else None
+    metrics["gate"] = gate_metrics(rows, gt)
+    metrics["runtime"] = runtime_metrics(rows)
     write_text_atomic(out_dir / METRICS_NAME, json.dumps(metrics, indent=1, allow_nan=False) + "\n")
     return metrics
