@@ -41,9 +41,9 @@ def trajectory_metrics(out_dir: Path) -> dict:
     est_path, gt_path = out_dir / "trajectory.txt", out_dir / "trajectory_gt.txt"
     if not est_path.is_file():
         raise InputError("no trajectory.txt: run the slam stage first", out_dir)
+    ts_e, P = read_tum(est_path)
     if not gt_path.is_file():
         return _unavailable("no trajectory_gt.txt (the source has no ground-truth poses)")
-    ts_e, P = read_tum(est_path)
     ts_g, Q = read_tum(gt_path)
     i_e, i_g = associate(ts_e, ts_g)
     if len(i_e) < 3:
