@@ -105,6 +105,11 @@ class Manifest(_Model):
         default_factory=list,
         description="Synthetic sequences generated into dataset_root when missing.",
     )
+    retries: int | None = Field(
+        None, ge=0, le=20,
+        description="Times a failed job is retried before it is marked failed (default 2; "
+        "`process --retries` wins). Not a config setting: it must not change config hashes.",
+    )
     source: Path | None = Field(None, exclude=True)
 
     @field_validator("cohort")

@@ -1,0 +1,372 @@
+"""The SQLite job ledger at `<output_root>/ledger.sqlite`: one row per (sequence, stage).
+
+It is the queue and the record at once: workers claim the next ready job in a write transaction
+(`BEGIN IMMEDIATE`, so two workers or two `process` commands never take the same one), heartbeat
+while they run it and write its outcome; a job left `running` by a dead worker (pid gone on this
+host, or heartbeat stale) goes back to pending. `events` is the append-only history (every claim,
+run, skip, failure and requeue) that `status` and the tests read.
+
+The file must live on a local disk of the host that writes it: SQLite's locking is not safe over
+network file systems, which is why the Ray executor writes it from the driver only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import sqlite3
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from endomd_batch.errors import EndoMDError
+
+LEDGER_NAME = "ledger.sqlite"
+SCHEMA_VERSION = 1
+
+PENDING, RUNNING, DONE, FAILED, SKIPPED = "pending", "running", "done", "failed", "skipped"
+FINISHED = (DONE, SKIPPED)  # states that let the next stage of the sequence start
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS jobs (
+    seq_id TEXT NOT NULL,
+    stage TEXT NOT NULL,
+    seq_order INTEGER NOT NULL,
+    stage_order INTEGER NOT NULL,
+    state TEXT NOT NULL,
+    outcome TEXT,              -- ran | unchanged | unavailable (done/skipped jobs)
+    attempts INTEGER NOT NULL DEFAULT 0,
+    max_attempts INTEGER NOT NULL DEFAULT 3,
+    worker TEXT, device TEXT, host TEXT, pid INTEGER,
+    claimed_at REAL, heartbeat_at REAL, finished_at REAL, seconds REAL,
+    error TEXT,
+    input_hash TEXT, config_hash TEXT,   -- of the last success: a rerun with equal ones skips
+    n_frames INTEGER,
+    spec TEXT NOT NULL,                  -- JSON JobSpec: what a worker needs to run it
+    PRIMARY KEY (seq_id, stage)
+);
+CREATE TABLE IF NOT EXISTS runs (
+    run_id TEXT PRIMARY KEY, host TEXT, pid INTEGER, executor TEXT,
+    started_at REAL, heartbeat_at REAL, finished_at REAL
+);
+CREATE TABLE IF NOT EXISTS events (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, at REAL NOT NULL, seq_id TEXT, stage TEXT,
+    event TEXT NOT NULL, worker TEXT, detail TEXT
+);
+"""
+
+
+@dataclass(frozen=True)
+class JobRow:
+    seq_id: str
+    stage: str
+    state: str
+    outcome: str | None
+    attempts: int
+    max_attempts: int
+    worker: str | None
+    device: str | None
+    claimed_at: float | None
+    finished_at: float | None
+    seconds: float | None
+    error: str | None
+    input_hash: str | None
+    config_hash: str | None
+    n_frames: int | None
+    spec: str
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A job a worker now holds: its spec and the hashes of its last success."""
+
+    seq_id: str
+    stage: str
+    spec: dict
+    attempt: int
+    input_hash: str | None
+    config_hash: str | None
+
+
+@dataclass(frozen=True)
+class WorkerId:
+    name: str
+    device: str
+    pid: int
+    host: str
+
+    @classmethod
+    def this_process(cls, name: str, device: str) -> WorkerId:
+        return cls(name, device, os.getpid(), socket.gethostname())
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this pid runs on this host (a zombie counts as dead)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            # the state letter follows the parenthesised command name, which may hold spaces
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def _one_line(text: str) -> str:
+    return " / ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
+class Ledger:
+    """One connection to the ledger; open one per process (SQLite connections are not shared)."""
+
+    def __init__(self, path: Path, stale_after_s: float = 120.0):
+        self.path = Path(path)
+        self.stale_after_s = stale_after_s
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # isolation_level=None: we issue BEGIN IMMEDIATE ourselves, so a claim's read and
+            # write happen under one write lock
+            self.db = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
+            self.db.row_factory = sqlite3.Row
+            self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute("PRAGMA synchronous=NORMAL")
+            with self._write():
+                for stmt in _SCHEMA.split(";"):
+                    if stmt.strip():
+                        self.db.execute(stmt)
+                self.db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)",
+                                (str(SCHEMA_VERSION),))
+            version = self.db.execute(
+                "SELECT value FROM meta WHERE key='schema_version'").fetchone()[0]
+        except OSError as exc:
+            raise EndoMDError(f"cannot create the ledger ({exc.strerror or exc})",
+                              exc.filename or self.path) from None
+        except sqlite3.DatabaseError as exc:
+            raise EndoMDError(f"cannot open the ledger ({exc})", self.path) from None
+        if version != str(SCHEMA_VERSION):
+            raise EndoMDError(f"ledger schema {version} is not {SCHEMA_VERSION}", self.path)
+
+    def close(self) -> None:
+        with contextlib.suppress(sqlite3.Error):
+            self.db.close()
+
+    def __enter__(self) -> Ledger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextlib.contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction; SQLite errors (disk full, read-only) become one-line errors."""
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self.db
+            except BaseException:
+                self.db.execute("ROLLBACK")
+                raise
+            self.db.execute("COMMIT")
+        except sqlite3.OperationalError as exc:
+            raise EndoMDError(f"ledger write failed ({exc})", self.path) from None
+
+    def _event(self, seq_id: str | None, stage: str | None, event: str, worker: str | None = None,
+               detail: str | None = None) -> None:
+        self.db.execute(
+            "INSERT INTO events (at, seq_id, stage, event, worker, detail) VALUES (?,?,?,?,?,?)",
+            (time.time(), seq_id, stage, event, worker, detail))
+
+    # -- runs ---------------------------------------------------------------------------------
+    def start_run(self, run_id: str, executor: str) -> None:
+        now = time.time()
+        with self._write() as db:
+            db.execute("INSERT INTO runs VALUES (?,?,?,?,?,?,NULL)",
+                       (run_id, socket.gethostname(), os.getpid(), executor, now, now))
+
+    def heartbeat_run(self, run_id: str) -> None:
+        with self._write() as db:
+            db.execute("UPDATE runs SET heartbeat_at=? WHERE run_id=?", (time.time(), run_id))
+
+    def finish_run(self, run_id: str) -> None:
+        with self._write() as db:
+            db.execute("UPDATE runs SET finished_at=? WHERE run_id=?", (time.time(), run_id))
+
+    def _live_other_runs(self, run_id: str) -> int:
+        now, host, n = time.time(), socket.gethostname(), 0
+        for r in self.db.execute("SELECT * FROM runs WHERE finished_at IS NULL AND run_id != ?",
+                                 (run_id,)):
+            fresh = now - (r["heartbeat_at"] or 0) < self.stale_after_s
+            if fresh and (r["host"] != host or pid_alive(r["pid"])):
+                n += 1
+        return n
+
+    # -- planning -----------------------------------------------------------------------------
+    def enqueue(self, run_id: str, jobs: Iterable[tuple[str, str, int, int, dict]],
+                max_attempts: int, force: bool = False,
+                failed_now: dict[str, str] | None = None) -> bool:
+        """Add or refresh this run's jobs; returns whether another live run was joined.
+
+        With no other live run every finished job goes back to pending: the worker that claims it
+        re-checks its hashes and skips it when nothing changed. While another `process` runs on
+        the same root its finished jobs are left alone (they are current), so neither command
+        repeats the other's work. `failed_now`: sequences that failed while planning (bad
+        overrides) → their jobs are failed with that reason at once.
+        """
+        failed_now = failed_now or {}
+        with self._write() as db:
+            self._requeue_stale(db)
+            joined = self._live_other_runs(run_id) > 0
+            for seq_id, stage, seq_order, stage_order, spec in jobs:
+                row = db.execute("SELECT state FROM jobs WHERE seq_id=? AND stage=?",
+                                 (seq_id, stage)).fetchone()
+                spec_json = json.dumps(spec, sort_keys=True)
+                err = failed_now.get(seq_id)
+                if row is None:
+                    db.execute(
+                        "INSERT INTO jobs (seq_id, stage, seq_order, stage_order, state, attempts,"
+                        " max_attempts, spec, error) VALUES (?,?,?,?,?,0,?,?,?)",
+                        (seq_id, stage, seq_order, stage_order, FAILED if err else PENDING,
+                         max_attempts, spec_json, err))
+                    continue
+                if row["state"] == RUNNING or (joined and row["state"] != PENDING):
+                    continue
+                db.execute(
+                    "UPDATE jobs SET state=?, attempts=0, max_attempts=?, seq_order=?,"
+                    " stage_order=?, spec=?, error=?, outcome=NULL WHERE seq_id=? AND stage=?",
+                    (FAILED if err else PENDING, max_attempts, seq_order, stage_order, spec_json,
+                     err, seq_id, stage))
+                if force:
+                    db.execute("UPDATE jobs SET input_hash=NULL, config_hash=NULL"
+                               " WHERE seq_id=? AND stage=?", (seq_id, stage))
+            self._event(None, None, "enqueue", run_id, "joined" if joined else None)
+        return joined
+
+    # -- claiming -----------------------------------------------------------------------------
+    def _requeue_stale(self, db: sqlite3.Connection) -> int:
+        """Running jobs whose worker is gone go back to pending (or fail, out of attempts)."""
+        now, host, n = time.time(), socket.gethostname(), 0
+        for r in db.execute("SELECT * FROM jobs WHERE state=?", (RUNNING,)).fetchall():
+            stale = now - (r["heartbeat_at"] or 0) > self.stale_after_s
+            dead = r["host"] == host and r["pid"] is not None and not pid_alive(r["pid"])
+            if stale or dead:
+                self._release(db, r["seq_id"], r["stage"], r["attempts"], r["max_attempts"],
+                              f"worker {r['worker']} died while running it", r["worker"])
+                n += 1
+        return n
+
+    def requeue_dead(self) -> int:
+        with self._write() as db:
+            return self._requeue_stale(db)
+
+    def claim(self, worker: WorkerId, seq_ids: list[str],
+              prefer: str | None = None) -> Claim | None:
+        """Take the next ready job of these sequences (earlier stages finished), or None."""
+        with self._write() as db:
+            self._requeue_stale(db)
+            row = db.execute(
+                """SELECT j.* FROM jobs j
+                   WHERE j.state = 'pending' AND j.seq_id IN (SELECT value FROM json_each(?))
+                     AND NOT EXISTS (SELECT 1 FROM jobs p WHERE p.seq_id = j.seq_id
+                                     AND p.stage_order < j.stage_order
+                                     AND p.state NOT IN ('done', 'skipped'))
+                   ORDER BY (j.seq_id = ?) DESC, j.seq_order, j.stage_order LIMIT 1""",
+                (json.dumps(seq_ids), prefer)).fetchone()
+            if row is None:
+                return None
+            now = time.time()
+            db.execute(
+                "UPDATE jobs SET state='running', attempts=attempts+1, worker=?, device=?, host=?,"
+                " pid=?, claimed_at=?, heartbeat_at=?, finished_at=NULL, seconds=NULL"
+                " WHERE seq_id=? AND stage=?",
+                (worker.name, worker.device, worker.host, worker.pid, now, now, row["seq_id"],
+                 row["stage"]))
+            self._event(row["seq_id"], row["stage"], "claimed", worker.name,
+                        f"attempt {row['attempts'] + 1}")
+        return Claim(row["seq_id"], row["stage"], json.loads(row["spec"]), row["attempts"] + 1,
+                     row["input_hash"], row["config_hash"])
+
+    def heartbeat(self, worker: WorkerId) -> None:
+        with self._write() as db:
+            db.execute("UPDATE jobs SET heartbeat_at=? WHERE state='running' AND worker=?",
+                       (time.time(), worker.name))
+
+    def has_open_jobs(self, seq_ids: list[str]) -> bool:
+        """Whether any job of these sequences is still pending or running."""
+        row = self.db.execute(
+            "SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'running')"
+            " AND seq_id IN (SELECT value FROM json_each(?))", (json.dumps(seq_ids),)).fetchone()
+        return row[0] > 0
+
+    # -- outcomes -----------------------------------------------------------------------------
+    def finish(self, claim: Claim, worker: WorkerId, state: str, outcome: str, seconds: float,
+               input_hash: str | None, config_hash: str | None, n_frames: int | None = None,
+               note: str | None = None) -> None:
+        with self._write() as db:
+            db.execute(
+                "UPDATE jobs SET state=?, outcome=?, finished_at=?, seconds=?, input_hash=?,"
+                " config_hash=?, n_frames=COALESCE(?, n_frames), error=?"
+                " WHERE seq_id=? AND stage=? AND worker=?",
+                (state, outcome, time.time(), seconds, input_hash, config_hash, n_frames, note,
+                 claim.seq_id, claim.stage, worker.name))
+            self._event(claim.seq_id, claim.stage, outcome, worker.name, f"{seconds:.3f}s")
+
+    def fail(self, claim: Claim, worker: WorkerId, error: str, seconds: float) -> str:
+        """Record a failure: back to pending while attempts remain, else failed. Returns state."""
+        with self._write() as db:
+            row = db.execute("SELECT attempts, max_attempts, state, worker FROM jobs"
+                             " WHERE seq_id=? AND stage=?", (claim.seq_id, claim.stage)).fetchone()
+            if row["state"] != RUNNING or row["worker"] != worker.name:
+                return row["state"]  # requeued as stale meanwhile: another worker owns it now
+            state = self._release(db, claim.seq_id, claim.stage, row["attempts"],
+                                  row["max_attempts"], error, worker.name)
+            db.execute("UPDATE jobs SET seconds=? WHERE seq_id=? AND stage=?",
+                       (seconds, claim.seq_id, claim.stage))
+        return state
+
+    def _release(self, db: sqlite3.Connection, seq_id: str, stage: str, attempts: int,
+                 max_attempts: int, error: str, worker: str | None) -> str:
+        error = _one_line(error)
+        state = PENDING if attempts < max_attempts else FAILED
+        db.execute(
+            "UPDATE jobs SET state=?, error=?, finished_at=?, input_hash=NULL, config_hash=NULL"
+            " WHERE seq_id=? AND stage=?", (state, error, time.time(), seq_id, stage))
+        self._event(seq_id, stage, "failed" if state == FAILED else "retry", worker, error)
+        if state == FAILED:
+            # the later stages of this sequence cannot run: say why instead of leaving them pending
+            db.execute(
+                "UPDATE jobs SET state='failed', error=? WHERE seq_id=? AND stage_order >"
+                " (SELECT stage_order FROM jobs WHERE seq_id=? AND stage=?) AND state='pending'",
+                (f"not run: {stage} failed", seq_id, seq_id, stage))
+        return state
+
+    # -- reading ------------------------------------------------------------------------------
+    def jobs(self, seq_ids: list[str] | None = None) -> list[JobRow]:
+        q = "SELECT * FROM jobs"
+        args: tuple = ()
+        if seq_ids is not None:
+            q += " WHERE seq_id IN (SELECT value FROM json_each(?))"
+            args = (json.dumps(seq_ids),)
+        rows = self.db.execute(q + " ORDER BY seq_order, seq_id, stage_order", args).fetchall()
+        return [JobRow(**{k: r[k] for k in JobRow.__dataclass_fields__}) for r in rows]
+
+    def events(self, event: str | None = None) -> list[sqlite3.Row]:
+        if event is None:
+            return self.db.execute("SELECT * FROM events ORDER BY id").fetchall()
+        return self.db.execute("SELECT * FROM events WHERE event=? ORDER BY id",
+                               (event,)).fetchall()
+
+
+def open_existing(output_root: Path) -> Ledger:
+    """The ledger of an output root that must already have one (status, export)."""
+    path = Path(output_root) / LEDGER_NAME
+    if not path.is_file():
+        raise EndoMDError("no ledger here (run `endomd-batch process` first)", path)
+    return Ledger(path)

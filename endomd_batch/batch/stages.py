@@ -1,0 +1,261 @@
+"""The five stages of one sequence as jobs: ingest → match → slam → export → evaluate.
+
+A job is a JSON-able `JobSpec` (what the ledger stores and Ray ships); `execute` runs it in
+whatever process holds it and returns a `JobResult` — it never touches the ledger, and writes only
+inside the sequence's own output folder. Each stage first hashes its inputs and its part of the
+config; when both equal those of its last success (recorded in the ledger) and its outputs exist,
+it is skipped as `unchanged`.
+
+The "match" stage precomputes what the SLAM will ask the matcher for without knowing its state:
+the global descriptor of every frame (keyframes and relocalization queries use them) and the
+matches of every consecutive pair (the SLAM tracks a frame against the previous one right after a
+keyframe and while lost). They go into the same HDF5 MatchCache the SLAM reads, so its hits are
+free; pairs against older keyframes (known only during the run) stay the SLAM's to compute.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from endomd_batch.errors import EndoMDError
+
+STAGES = ("ingest", "match", "slam", "export", "evaluate")
+FRAME_STORE_NAME = "frames.h5"
+SLAM_OUTPUTS = ("trajectory.txt", "frames.csv", "static_gaussians.ply", "config.yaml")
+
+Progress = Callable[[int, int | None], None]
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    seq_id: str
+    stage: str
+    seq_dir: str
+    out_dir: str
+    gt_dir: str | None
+    frames: dict[str, Any] | None
+    config: dict[str, Any]  # the resolved EndoMDConfig (model_dump, json mode)
+    force: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> JobSpec:
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class JobResult:
+    seq_id: str
+    stage: str
+    state: str  # done | skipped | failed
+    outcome: str  # ran | unchanged | unavailable | error
+    seconds: float
+    input_hash: str | None = None
+    config_hash: str | None = None
+    n_frames: int | None = None
+    note: str | None = None
+
+
+@dataclass(frozen=True)
+class _Done:
+    outcome: str
+    input_hash: str | None
+    config_hash: str | None
+    n_frames: int | None = None
+    note: str | None = None
+
+
+def hash_json(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def hash_files(paths: list[Path]) -> str:
+    """Content hash of files (name + bytes), in the given order; a missing file hashes as such."""
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.name.encode() + b"\0")
+        if not p.is_file():
+            h.update(b"<missing>")
+            continue
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def hash_tree_stat(root: Path | None) -> str:
+    """Names, sizes and mtimes under a folder (ground truth: large, and rewritten only by synth)."""
+    h = hashlib.sha256()
+    if root is None or not root.is_dir():
+        return h.hexdigest()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            st = p.stat()
+            h.update(f"{p.relative_to(root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def _config(spec: JobSpec, device: str | None = None):
+    from endomd_batch.config import EndoMDConfig
+
+    cfg = EndoMDConfig.model_validate(spec.config)
+    if device is not None:
+        cfg.device = device
+    return cfg
+
+
+def slam_config_hash(config: dict[str, Any]) -> str:
+    """What the SLAM's result depends on: everything but the device name and the later stages'
+    sections (cuda:0 vs cuda:1 or a new mesh voxel size must not rerun the SLAM)."""
+    return hash_json({k: v for k, v in config.items() if k not in ("device", "export", "evaluation")})
+
+
+def _unchanged(recorded: tuple[str | None, str | None], ih: str, ch: str, outputs: list[Path],
+               force: bool) -> bool:
+    return (not force and recorded == (ih, ch) and all(p.is_file() for p in outputs))
+
+
+def _store_hash(store_path: Path) -> str:
+    from endomd_batch.batch.slam_stage import store_hash
+    from endomd_batch.data.framestore import FrameStore
+
+    with FrameStore(store_path) as store:
+        return store_hash(store)
+
+
+def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    from endomd_batch.data.framestore import FrameStore
+    from endomd_batch.data.ingest import FrameRange, ingest_sequence
+
+    cfg = _config(spec)
+    frames = None if spec.frames is None else FrameRange(**spec.frames)
+    out = Path(spec.out_dir)
+    res = ingest_sequence(Path(spec.seq_dir), out / FRAME_STORE_NAME, cfg.ingest, frames=frames,
+                          sequence_id=spec.seq_id, force=spec.force, progress=progress)
+    with FrameStore(res.store_path) as store:
+        fingerprint = store.attrs.get("input_fingerprint")
+    ch = hash_json({"ingest": spec.config["ingest"], "frames": spec.frames})
+    return _Done("unchanged" if res.skipped else "ran", fingerprint, ch, res.n_frames)
+
+
+def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    from endomd_batch.data.framestore import FrameStore
+    from endomd_batch.matching.base import MatchImage, matcher_key
+    from endomd_batch.matching.cache import CachedMatcher, cache_path_for
+    from endomd_batch.matching.registry import build_matcher
+
+    cfg = _config(spec, device)
+    store_path = Path(spec.out_dir) / FRAME_STORE_NAME
+    ih = _store_hash(store_path)
+    matcher = build_matcher(cfg.matching)
+    ch = matcher_key(matcher)
+    if _unchanged(recorded, ih, ch, [cache_path_for(store_path, ch)], spec.force):
+        return _Done("unchanged", ih, ch)
+    with FrameStore(store_path) as store:
+        cached = CachedMatcher.open(matcher, store_path, ih)
+        try:
+            prev = None
+            for f in store:
+                img = MatchImage(f.position, f.rgb)
+                cached.descriptor(img)
+                if prev is not None:
+                    cached.match(prev, img)
+                prev = img
+                if progress is not None:
+                    progress(f.position + 1, len(store))
+        finally:
+            cached.close()
+        n = len(store)
+    return _Done("ran", ih, ch, n, f"{cached.computed_pairs} pairs, "
+                 f"{cached.computed_descriptors} descriptors computed")
+
+
+def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    from endomd_batch.batch.slam_stage import run_slam_stage
+
+    out = Path(spec.out_dir)
+    store_path = out / FRAME_STORE_NAME
+    ih = _store_hash(store_path)
+    ch = slam_config_hash(spec.config)
+    if _unchanged(recorded, ih, ch, [out / n for n in SLAM_OUTPUTS], spec.force):
+        return _Done("unchanged", ih, ch)
+    cfg = _config(spec, device)
+    res = run_slam_stage(store_path, out, cfg,
+                         progress=None if progress is None else (lambda d, n, _log: progress(d, n)))
+    return _Done("ran", ih, ch, res.n_frames,
+                 f"{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
+                 f"{res.matcher_pairs_computed} pairs matched in the SLAM")
+
+
+def _export_inputs(out: Path) -> list[Path]:
+    return [out / "static_gaussians.ply", out / "trajectory.txt", out / "frames.csv"]
+
+
+def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    from endomd_batch.export.mesh import export_mesh
+
+    out = Path(spec.out_dir)
+    store_path = out / FRAME_STORE_NAME
+    ih = hash_json([_store_hash(store_path), hash_files(_export_inputs(out))])
+    ch = hash_json({"export": spec.config["export"], "render": spec.config["render"]})
+    cfg = _config(spec)
+    if not cfg.export.mesh:
+        return _Done("ran", ih, ch, note="mesh export disabled (export.mesh: false)")
+    if _unchanged(recorded, ih, ch, [out / "mesh.ply"], spec.force):
+        return _Done("unchanged", ih, ch)
+    res = export_mesh(out, store_path, cfg)
+    return _Done("ran", ih, ch, note=f"mesh: {res.n_views} views, {res.n_triangles} triangles")
+
+
+def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    try:
+        from endomd_batch.evaluate.sequence import evaluate_sequence
+    except ImportError:
+        return _Done("unavailable", None, None, note="skipped: evaluation not available")
+    out = Path(spec.out_dir)
+    gt = Path(spec.gt_dir) if spec.gt_dir else None
+    inputs = _export_inputs(out) + [out / "trajectory_gt.txt", out / "mesh.ply"]
+    ih = hash_json([hash_files(inputs), hash_tree_stat(out / "transient"),
+                    hash_tree_stat(gt)])
+    ch = hash_json({k: v for k, v in spec.config.items() if k != "device"})
+    if _unchanged(recorded, ih, ch, [out / "metrics.json"], spec.force):
+        return _Done("unchanged", ih, ch)
+    evaluate_sequence(out, _config(spec), gt)
+    return _Done("ran", ih, ch)
+
+
+_RUNNERS = {"ingest": _run_ingest, "match": _run_match, "slam": _run_slam,
+            "export": _run_export, "evaluate": _run_evaluate}
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line a user can act on: project errors as they are, OS errors with their file."""
+    if isinstance(exc, EndoMDError):
+        text = str(exc)
+    elif isinstance(exc, OSError) and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    return " / ".join(p.strip() for p in text.splitlines() if p.strip())
+
+
+def execute(spec: JobSpec, device: str, recorded: tuple[str | None, str | None] = (None, None),
+            progress: Progress | None = None) -> JobResult:
+    """Run one job; every failure comes back as a `failed` result with a one-line reason."""
+    t0 = time.perf_counter()
+    try:
+        done = _RUNNERS[spec.stage](spec, device, recorded, progress)
+    except Exception as exc:  # the job fails alone; the worker lives on for the next one
+        return JobResult(spec.seq_id, spec.stage, "failed", "error", time.perf_counter() - t0,
+                         note=describe_error(exc))
+    state = "skipped" if done.outcome == "unavailable" else "done"
+    return JobResult(spec.seq_id, spec.stage, state, done.outcome, time.perf_counter() - t0,
+                     done.input_hash, done.config_hash, done.n_frames, done.note)

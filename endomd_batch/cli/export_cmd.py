@@ -1,0 +1,49 @@
+"""`endomd-batch export`: rebuild the exports (mesh.ply) of finished runs without the SLAM."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from endomd_batch.batch.stages import JobSpec, execute
+from endomd_batch.cli.app import app
+from endomd_batch.config import load_config
+from endomd_batch.errors import InputError
+
+
+def sequence_dirs(path: Path) -> list[Path]:
+    """`path` itself when it is a sequence output folder, else its sequence subfolders."""
+    if (path / "static_gaussians.ply").is_file():
+        return [path]
+    if not path.is_dir():
+        raise InputError("not a folder", path)
+    found = sorted(p for p in path.iterdir() if (p / "static_gaussians.ply").is_file())
+    if not found:
+        raise InputError("no sequence output here (no static_gaussians.ply in it or its "
+                         "subfolders)", path)
+    return found
+
+
+@app.command()
+def export(
+    path: Path = typer.Argument(..., help="A sequence output folder or a cohort output root."),
+    set_: list[str] = typer.Option([], "--set", help="Override a setting (e.g. export.voxel_mm=1)."),
+) -> None:
+    """Re-export from each run's saved state (static PLY, trajectory, frames.csv, config.yaml)."""
+    console = Console(stderr=True)
+    failed = 0
+    for out in sequence_dirs(path):
+        cfg = load_config(out / "config.yaml", list(set_))
+        spec = JobSpec(out.name, "export", "", str(out), None, None,
+                       cfg.model_dump(mode="json"), force=True)
+        res = execute(spec, "cpu")
+        if res.state == "failed":
+            failed += 1
+            print(f"error: {out.name}: {res.note}", file=sys.stderr)
+        else:
+            console.print(f"{out.name}: {res.note or res.outcome} ({res.seconds:.1f} s)")
+    if failed:
+        raise typer.Exit(2)
