@@ -1,0 +1,34 @@
+"""`endomd-batch report`: the cohort's HTML report (evaluates sequences that lack metrics)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from endomd_batch.cli.app import app
+from endomd_batch.errors import InputError
+
+
+@app.command()
+def report(
+    output_root: Path = typer.Argument(..., help="A cohort's output root."),
+    evaluate_missing: bool = typer.Option(
+        True, help="Evaluate sequence folders that have outputs but no metrics.json yet."),
+) -> None:
+    """Write <output_root>/report/index.html (cohort table, a page per sequence with plots)."""
+    from endomd_batch.evaluate.sequence import METRICS_NAME, evaluate_sequence
+    from endomd_batch.report.html import write_report
+
+    if not output_root.is_dir():
+        raise InputError("output root not found", output_root)
+    console = Console(stderr=True)
+    if evaluate_missing:
+        for d in sorted(p for p in output_root.iterdir() if p.is_dir()):
+            if (d / "trajectory.txt").is_file() and not (d / METRICS_NAME).is_file():
+                with console.status(f"evaluating {d.name}…"):
+                    evaluate_sequence(d)
+    with console.status("report…"):
+        index = write_report(output_root)
+    console.print(str(index))

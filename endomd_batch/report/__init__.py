@@ -1,0 +1,1 @@
+"""The self-contained HTML report of a cohort (no scripts, no CDN: opens offline)."""
