@@ -10,7 +10,13 @@ import torch
 
 from endomd_batch.evaluate.image import mask_scores, psnr, ssim
 from endomd_batch.evaluate.lpips import LPIPS
-from endomd_batch.evaluate.summary import format_summary_csv, summary_rows, write_summary
+from endomd_batch.evaluate.summary import (
+    format_summary_csv,
+    is_ablation,
+    summary_rows,
+    table2,
+    write_summary,
+)
 from endomd_batch.evaluate.trajectory import associate, ate, rpe
 from endomd_batch.export.tum import read_tum, write_tum
 from endomd_batch.geometry.se3 import from_rt
@@ -238,6 +244,9 @@ def test_summary_csv_has_a_row_per_sequence_and_mean_and_std(tmp_path):
     assert rows["a"]["lpips"] == "" and rows["mean"]["lpips"] == ""  # unavailable, not zero
     assert rows["c"]["memory"] == "0"
     assert format_summary_csv(summary_rows(tmp_path)) == (tmp_path / "summary.csv").read_text()
+    rows = summary_rows(tmp_path)
+    assert is_ablation(rows) and table2(rows).row_count == 2  # memory off / on
+    assert not is_ablation(rows[:2])
 
 
 def test_summary_of_a_root_without_metrics_is_an_input_error(tmp_path):

@@ -133,6 +133,14 @@ def is_ablation(rows: list[dict]) -> bool:
     return len({(r["memory"], r["decomposition"]) for r in rows}) > 1
 
 
+def ablation_groups(rows: list[dict]) -> dict[tuple[bool, bool], list[dict]]:
+    """Rows by (memory, decomposition) setting, sorted as the paper's Table 2."""
+    groups: dict[tuple[bool, bool], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((bool(r["memory"]), bool(r["decomposition"])), []).append(r)
+    return dict(sorted(groups.items()))
+
+
 def table2(rows: list[dict]) -> Table:
     """The paper's Table 2 layout: one row per (memory, decomposition) setting, means."""
     cols = [c for c in COLUMNS if c[0] in TABLE1]
@@ -141,10 +149,7 @@ def table2(rows: list[dict]) -> Table:
         t.add_column(h, justify="center")
     for _, _, head, _ in cols:
         t.add_column(head, justify="right")
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((bool(r["memory"]), bool(r["decomposition"])), []).append(r)
-    for (mem, dec), rs in sorted(groups.items()):
+    for (mem, dec), rs in ablation_groups(rows).items():
         t.add_row("✓", "✓" if mem else "", "✓" if dec else "", str(len(rs)),
                   *(_cell(mean_std([r[n] for r in rs])[0], d) for n, _, _, d in cols))
     return t

@@ -15,6 +15,7 @@ from endomd_batch.evaluate.sequence import METRICS_NAME
 from endomd_batch.evaluate.summary import (
     COLUMNS,
     TABLE1,
+    ablation_groups,
     is_ablation,
     mean_std,
     read_metrics,
@@ -69,10 +70,7 @@ def _ablation_table(rows: list[dict]) -> str:
     cols = [c for c in COLUMNS if c[0] in TABLE1]
     head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h, _ in cols)
     out = [f"<table><tr><th>Memory</th><th>Decomposition</th><th>n</th>{head}</tr>"]
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((bool(r["memory"]), bool(r["decomposition"])), []).append(r)
-    for (mem, dec), rs in sorted(groups.items()):
+    for (mem, dec), rs in ablation_groups(rows).items():
         cells = "".join(f"<td>{_num(mean_std([r[n] for r in rs])[0], d)}</td>"
                         for n, _, _, d in cols)
         out.append(f"<tr><td>{'✓' if mem else ''}</td><td>{'✓' if dec else ''}</td>"
