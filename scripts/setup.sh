@@ -12,6 +12,18 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 VPY=.venv/bin/python
+# --test (the README's test command and .ci/run): the tests also need Debian's chromium, the
+# headless browser the HTML report is tested in. The demo does not, so it is only installed here.
+if [ "${1:-}" = "--test" ] && ! command -v chromium >/dev/null 2>&1; then
+  echo "setup: installing Debian's chromium (headless browser for the report test)" >&2
+  SUDO=""
+  if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
+  if ! { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq \
+         --no-install-recommends chromium >/dev/null; }; then
+    echo "setup: could not install chromium with apt-get; install it and rerun" >&2
+    exit 1
+  fi
+fi
 stamp=.venv/.endomd-installed
 want=$(sha256sum pyproject.toml | cut -c1-16)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VPY" -c "import endomd_batch, torch" 2>/dev/null; then
