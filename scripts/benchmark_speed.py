@@ -132,7 +132,7 @@ def main() -> None:
                   f"{r['mapped_frames']}/{r['frames']}", f"{r['peak_rss_mb']:.0f}",
                   "—" if r["peak_cuda_mb"] is None else f"{r['peak_cuda_mb']:.0f}",
                   str(r["torch_threads"]))
-    Console().print(t)
+    Console(width=max(Console().width, 120)).print(t)
     if len(results) < len(devices):
         sys.exit(1)
 
