@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import csv
+import io
+import json
 from pathlib import Path
 
+import h5py
+import numpy as np
 import yaml
 
 from endomd_batch.data.synth import SynthSpec, generate_sequence
@@ -19,6 +24,8 @@ TINY_CONFIG = {
     "export": {"voxel_mm": 1.0, "trunc_mm": 4.0},
 }
 REPO = Path(__file__).resolve().parents[1]
+TIMING_COLUMNS = {"track_ms", "map_ms"}
+NOT_COMPARED = ("ledger.sqlite",)  # plus the matcher caches: same content, write-order layout
 
 
 def make_dataset(root: Path, n: int = 3, frames: int = 10) -> list[str]:
@@ -39,6 +46,50 @@ def write_cohort(tmp: Path, dataset: Path, ids: list[str], out: str = "out",
     manifest = {"cohort": "tiny", "dataset_root": str(dataset), "output_root": str(tmp / out),
                 "config": str(tmp / "tiny.yaml"), "sequences": [{"id": i} for i in ids]}
     manifest.update(extra or {})
-    path = tmp / f"manifest_{out}.yaml"
+    path = tmp / f"manifest_{out.replace('/', '_')}.yaml"
     path.write_text(yaml.safe_dump(manifest))
     return path
+
+
+def _frames_csv_without_timings(path: Path) -> list[dict]:
+    rows = list(csv.DictReader(io.StringIO(path.read_text())))
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def _h5_content(path: Path) -> dict:
+    import hdf5plugin  # noqa: F401
+
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()])
+                     if isinstance(obj, h5py.Dataset) else None)
+        out["attrs"] = {k: str(v) for k, v in f.attrs.items()}
+    return out
+
+
+def assert_same_outputs(ref: Path, other: Path) -> None:
+    """Byte-identical files, except: frames.csv and metrics.json without their timings, HDF5 by
+    content (layout may depend on write order)."""
+    def files(root):
+        return sorted(str(p.relative_to(root)) for p in root.rglob("*")
+                      if p.is_file() and p.name not in NOT_COMPARED and ".matches." not in p.name)
+
+    assert files(ref) == files(other)
+    for rel in files(ref):
+        a, b = ref / rel, other / rel
+        if a.name == "frames.csv":
+            assert _frames_csv_without_timings(a) == _frames_csv_without_timings(b), rel
+        elif a.name == "metrics.json":
+            ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
+            ja.pop("runtime", None), jb.pop("runtime", None)
+            assert ja == jb, rel
+        elif a.suffix == ".h5":
+            ca, cb = _h5_content(a), _h5_content(b)
+            assert ca.keys() == cb.keys(), rel
+            for k in ca:
+                if isinstance(ca[k], np.ndarray):
+                    assert np.array_equal(ca[k], cb[k]), f"{rel}:{k}"
+                elif k == "attrs":
+                    assert ca[k] == cb[k], rel
+        else:
+            assert a.read_bytes() == b.read_bytes(), rel

@@ -23,11 +23,10 @@ POLL_S = 0.25
 
 def _task(spec: dict, device: str, recorded: tuple, threads: int) -> dict:
     """Runs inside a Ray worker process: one job, its result as a plain dict."""
-    import torch
-
     from endomd_batch.batch.stages import JobSpec, execute
+    from endomd_batch.batch.workers import set_thread_count
 
-    torch.set_num_threads(threads)
+    set_thread_count(threads)  # as the local workers do, so both give the same results
     if device.startswith("cuda"):
         device = "cuda"  # Ray sets CUDA_VISIBLE_DEVICES to the GPU it granted
     return asdict(execute(JobSpec.from_dict(spec), device, tuple(recorded)))

@@ -236,14 +236,22 @@ _RUNNERS = {"ingest": _run_ingest, "match": _run_match, "slam": _run_slam,
             "export": _run_export, "evaluate": _run_evaluate}
 
 
-def describe_error(exc: BaseException) -> str:
-    """One line a user can act on: project errors as they are, OS errors with their file."""
+_DISK_FULL = ("No space left on device", "File too large", "Disk quota exceeded",
+              "database or disk is full")
+
+
+def describe_error(exc: BaseException, where: str | None = None) -> str:
+    """One line a user can act on: project errors as they are, OS errors with their file; a full
+    disk says so whichever library hit it (HDF5 reports it as a RuntimeError without the file)."""
     if isinstance(exc, EndoMDError):
         text = str(exc)
     elif isinstance(exc, OSError) and exc.strerror:
         text = f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
     else:
         text = f"{type(exc).__name__}: {exc}"
+    full = next((m for m in _DISK_FULL if m in text), None)
+    if full is not None and not isinstance(exc, EndoMDError):
+        text = f"{getattr(exc, 'filename', None) or where}: disk full while writing ({full})"
     return " / ".join(p.strip() for p in text.splitlines() if p.strip())
 
 
@@ -255,7 +263,7 @@ def execute(spec: JobSpec, device: str, recorded: tuple[str | None, str | None] 
         done = _RUNNERS[spec.stage](spec, device, recorded, progress)
     except Exception as exc:  # the job fails alone; the worker lives on for the next one
         return JobResult(spec.seq_id, spec.stage, "failed", "error", time.perf_counter() - t0,
-                         note=describe_error(exc))
+                         note=describe_error(exc, spec.out_dir))
     state = "skipped" if done.outcome == "unavailable" else "done"
     return JobResult(spec.seq_id, spec.stage, state, done.outcome, time.perf_counter() - t0,
                      done.input_hash, done.config_hash, done.n_frames, done.note)

@@ -1,0 +1,50 @@
+"""The Ray executor on a local Ray: the same cohort gives the local executor's outputs, the
+ledger is written by the driver only, and a bad sequence fails alone (slow)."""
+
+import os
+
+import pytest
+from cohortfactory import assert_same_outputs, make_dataset, write_cohort
+
+from endomd_batch.batch.cohort import RunOptions, run_cohort
+from endomd_batch.batch.ledger import Ledger
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray")
+    # one small instance for the module: start-up costs seconds and ~0.7 GB of helpers
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_and_local_executors_give_the_same_outputs(tmp_path, ray_local):
+    ids = make_dataset(tmp_path / "data", 2, frames=8)
+    opts = RunOptions(workers=2, devices="cpu")
+    local = run_cohort(_load(write_cohort(tmp_path, tmp_path / "data", ids, out="local")),
+                       log=lambda s: None, options=opts)
+    assert all(o.ok for o in local), [o.message for o in local]
+    m = _load(write_cohort(tmp_path, tmp_path / "data", ids + ["missing"], out="ray"))
+    res = {o.id: o for o in run_cohort(m, log=lambda s: None,
+                                       options=RunOptions(workers=2, devices="cpu",
+                                                          executor="ray"))}
+    assert all(res[i].ok for i in ids), [res[i].message for i in ids]
+    assert not res["missing"].ok and "not found" in res["missing"].message
+    for i in ids:
+        assert_same_outputs(tmp_path / "local" / i, tmp_path / "ray" / i)
+    with Ledger(tmp_path / "ray" / "ledger.sqlite") as led:
+        rows = [r for r in led.jobs() if r.worker]
+        claims = led.events("claimed")
+    # every job was claimed and recorded by this driver process, under Ray slot names
+    assert rows and all(r.worker.startswith("ray-cpu") for r in rows)
+    assert all(r.worker.endswith(f"-{os.getpid()}") for r in rows)
+    assert len(claims) == 2 * 5 + 3  # 10 jobs once each, the missing ingest three times
+
+
+def _load(path):
+    from endomd_batch.batch.manifest import load_manifest
+
+    return load_manifest(path)
