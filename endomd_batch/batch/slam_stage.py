@@ -18,6 +18,7 @@ from endomd_batch.atomic import write_text_atomic
 from endomd_batch.config import EndoMDConfig, config_to_yaml
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.export.frames_csv import write_frames_csv
+from endomd_batch.export.transient import MASK_DIR, TransientWriter
 from endomd_batch.export.tum import write_tum
 from endomd_batch.matching.cache import CachedMatcher
 from endomd_batch.matching.registry import build_matcher
@@ -59,14 +60,32 @@ def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
                    progress: Callable[[int, int | None, object], None] | None = None
                    ) -> SlamStageResult:
     t0 = time.perf_counter()
+    out_dir = Path(out_dir)
     with FrameStore(store_path) as store:
         matcher = CachedMatcher.open(build_matcher(cfg.matching), store_path, store_hash(store))
+        _remove_transient_outputs(out_dir)  # a fresh run: no earlier run's masks stay behind
+        writer = (TransientWriter(out_dir, store.width, store.height)
+                  if cfg.decomposition.enabled else None)
         try:
             result = run_sequence(store, cfg, store.K, store.width, store.height, matcher,
-                                  progress=progress)
+                                  progress=progress, on_transient=writer)
+            if writer is not None:
+                writer.finish()
         finally:
             matcher.close()
+            if writer is not None:
+                writer.close()
         write_slam_outputs(out_dir, store, result, cfg)
     return SlamStageResult(out_dir, len(result.logs), time.perf_counter() - t0,
                            len(result.mapper.field), len(result.keyframes),
                            matcher.computed_pairs)
+
+
+def _remove_transient_outputs(out_dir: Path) -> None:
+    """A run without the transient field must not leave an earlier run's masks beside its map."""
+    import shutil
+
+    from endomd_batch.export.transient import RENDERS_NAME
+
+    shutil.rmtree(out_dir / MASK_DIR, ignore_errors=True)
+    (out_dir / RENDERS_NAME).unlink(missing_ok=True)

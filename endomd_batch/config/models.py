@@ -270,6 +270,42 @@ class DecompositionSettings(Section):
     )
     w_transient: float = Field(0.01, ge=0.0, description="w_tr: weight of mean(α^t) (Eq. 7).")
     w_background: float = Field(0.01, ge=0.0, description="w_bg: weight of mean(1 − α^s) (Eq. 7).")
+    initial_opacity: float = Field(
+        0.05, gt=0.0, lt=1.0,
+        description="Opacity of a new transient Gaussian ('a small initial opacity', Eq. 8): it "
+        "starts nearly invisible and grows only where the static field fails.",
+    )
+    scale_factor: float = Field(
+        0.5, gt=0.0,
+        description="Initial transient scale (one sigma) as a fraction of the mean spacing of N_t "
+        "samples over the frame, so that a frame's set can cover it whatever N_t and resolution.",
+    )
+    activity_min_px: float = Field(
+        0.5, ge=0.0,
+        description="τ_act (Eq. 9): a transient Gaussian whose total blending weight over its "
+        "frame (in pixels) is below this is inactive and gets recycled.",
+    )
+    recycle_every_iterations: int = Field(
+        5, ge=1, description="Recycle a frame's inactive transients every this many of its steps."
+    )
+    recycle_duplicate_fraction: float = Field(
+        0.5, ge=0.0, le=1.0,
+        description="Share of recycled slots that duplicate the most active transients (split "
+        "beside them); the rest are re-sampled at the pixels the composite explains worst.",
+    )
+    transient_only_iterations: int | None = Field(
+        None, ge=0,
+        description="Transient-only fitting steps on a gate-closed frame (static frozen); "
+        "None: mapping.iterations.",
+    )
+    field: FieldSettings = Field(
+        default_factory=lambda: FieldSettings(
+            lr_means_mm=0.02, lr_log_scales=0.01, lr_logit_opacities=0.5, lr_colors=0.02
+        ),
+        description="Parameterisation and learning rates of the transient Gaussians. A frame's set "
+        "lives for that frame's few mapping steps, so its opacities and colours learn much faster "
+        "than the static field's.",
+    )
 
 
 class EndoMDConfig(Section):

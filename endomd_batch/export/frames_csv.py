@@ -10,7 +10,7 @@ from pathlib import Path
 from endomd_batch.atomic import write_text_atomic
 
 COLUMNS = ("frame", "gate", "rho", "n_valid", "relocalized", "keyframe", "track_ms", "map_ms",
-           "n_static", "path", "mapped")
+           "n_static", "path", "mapped", "transient_fraction")
 
 
 def write_frames_csv(path: str | Path, logs: Iterable) -> None:
@@ -20,7 +20,8 @@ def write_frames_csv(path: str | Path, logs: Iterable) -> None:
     for lg in logs:
         w.writerow([lg.frame, int(lg.gate), f"{lg.rho:.4f}", lg.n_valid, int(lg.relocalized),
                     int(lg.keyframe), f"{lg.track_ms:.1f}", f"{lg.map_ms:.1f}", lg.n_static,
-                    getattr(lg.path, "value", lg.path), int(lg.mapped)])
+                    getattr(lg.path, "value", lg.path), int(lg.mapped),
+                    "" if lg.transient_fraction is None else f"{lg.transient_fraction:.4f}"])
     write_text_atomic(path, buf.getvalue())
 
 

@@ -1,10 +1,16 @@
-"""Static mapping (Eq. 5 and the static half of Eq. 7): densify, optimise, prune.
+"""Mapping (Eq. 5–9): the static field, and each mapped frame's transient set.
 
 Frames arrive with a pose and the gate's verdict; the static field is only ever changed on
-gated frames (safe mapping). Each mapped frame first gets new Gaussians where the render at its
-pose does not explain it (silhouette low or depth behind the observation), then `iterations`
-Adam steps of λ_rgb·L1(colour) + λ_d·L1(depth) on valid pixels, alternating between the current
-frame and keyframes of the mapping window (drawn with the run's seeded generator), then pruning.
+gated frames (safe mapping). Each mapped frame first gets new static Gaussians where the static
+render at its pose does not explain it (silhouette low or depth behind the observation), and its
+own transient set (slam/transient.py); then `iterations` Adam steps alternate between the current
+frame and keyframes of the mapping window (drawn with the run's seeded generator). A step renders
+the static field and the target frame's transient set, composites them (Eq. 6) and minimises
+λ_rgb·L1(Î, I) + λ_d·L1(D̂^s, D) + w_tr·mean(α^t) + w_bg·mean(1 − α^s) (Eq. 7): depth supervises
+the static field only, and nothing but the frames themselves is used (self-supervised). On a
+gate-closed frame only its transient set is fitted over the frozen static render (the paper's
+transient-only fitting), so the tracker still gets a transient mask for the next frame (Eq. 1).
+With decomposition disabled the mapper is the single-field baseline (colour and depth L1 only).
 """
 
 from __future__ import annotations
@@ -15,8 +21,15 @@ import numpy as np
 import torch
 
 from endomd_batch.config.models import EndoMDConfig
+from endomd_batch.slam.transient import (
+    TransientSet,
+    carry_transient_set,
+    init_transient_set,
+    recycle,
+)
 from endomd_batch.splat import Camera, GaussianField, render
 from endomd_batch.splat.densify import densify_from_frame, prune
+from endomd_batch.splat.render import FieldRender, RenderResult, render_field
 
 
 @dataclass
@@ -27,16 +40,18 @@ class MapView:
     depth: torch.Tensor  # (H, W) mm, 0 invalid
     valid: torch.Tensor  # (H, W) bool
     world_to_camera: torch.Tensor  # (4, 4)
+    position: int = -1  # frame-store position (keys the frame's transient set)
 
     @classmethod
     def from_numpy(cls, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
-                   c2w: np.ndarray, device: torch.device) -> MapView:
+                   c2w: np.ndarray, device: torch.device, position: int = -1) -> MapView:
         w2c = np.linalg.inv(c2w)
         return cls(
             rgb=torch.from_numpy(rgb).to(device=device, dtype=torch.float32) / 255.0,
             depth=torch.from_numpy(np.ascontiguousarray(depth)).to(device=device, dtype=torch.float32),
             valid=torch.from_numpy(np.ascontiguousarray(valid)).to(device=device),
             world_to_camera=torch.from_numpy(w2c).to(device=device, dtype=torch.float32),
+            position=position,
         )
 
 
@@ -46,23 +61,42 @@ class MapStats:
     pruned: int
     iterations: int
     final_loss: float
+    recycled: int = 0  # transient slots recycled while mapping this frame
 
 
-def mapping_loss(pred_rgb: torch.Tensor, pred_depth: torch.Tensor, view: MapView,
-                 lambda_rgb: float, lambda_depth: float) -> torch.Tensor:
-    """λ_rgb·L1(Î, I) + λ_d·L1(D̂, D) over pixels with valid depth (Eq. 7's base terms).
+def mapping_loss(out: RenderResult, view: MapView, cfg: EndoMDConfig) -> torch.Tensor:
+    """Eq. 7 over pixels with valid depth: λ_rgb·L1(Î, I) + λ_d·L1(D̂^s, D), plus with a transient
+    render w_tr·mean(α^t) + w_bg·mean(1 − α^s).
 
     Pixels without depth (the far lumen past 100 mm, the scope's corners) are left out: the map
     cannot place geometry there, so fitting their colour would only pull Gaussians off surfaces.
     """
     m = view.valid
     n = m.sum().clamp_min(1)
-    l_rgb = (pred_rgb - view.rgb).abs().sum(-1)[m].sum() / (3 * n)
-    l_d = (pred_depth - view.depth).abs()[m].sum() / n
-    return lambda_rgb * l_rgb + lambda_depth * l_d
+    l_rgb = (out.rgb - view.rgb).abs().sum(-1)[m].sum() / (3 * n)
+    l_d = (out.depth - view.depth).abs()[m].sum() / n
+    loss = cfg.mapping.lambda_rgb * l_rgb + cfg.mapping.lambda_depth * l_d
+    if out.transient is not None:
+        d = cfg.decomposition
+        loss = (loss + d.w_transient * out.transient.alpha[m].sum() / n
+                + d.w_background * (1.0 - out.alpha[m]).sum() / n)
+    return loss
+
+
+def composite(static_rgb: torch.Tensor, transient: FieldRender) -> torch.Tensor:
+    """Eq. 6: Î = Î^t + (1 − α^t) ⊙ Î^s."""
+    return transient.rgb + (1.0 - transient.alpha).unsqueeze(-1) * static_rgb
+
+
+def residual_map(pred_rgb: torch.Tensor, view: MapView) -> torch.Tensor:
+    """(H, W) mean absolute colour error on valid pixels, 0 elsewhere (where to re-sample)."""
+    r = (pred_rgb.detach() - view.rgb).abs().mean(-1)
+    return torch.where(view.valid, r, torch.zeros_like(r))
 
 
 class StaticMapper:
+    """The static field and the transient sets of the frames being mapped."""
+
     def __init__(self, cfg: EndoMDConfig, camera: Camera, device: torch.device,
                  rng: np.random.Generator):
         self.cfg = cfg
@@ -70,11 +104,60 @@ class StaticMapper:
         self.device = device
         self.rng = rng
         self.field = GaussianField.empty(cfg.field, device=device)
+        self.transients: dict[int, TransientSet] = {}
+        self.last_transient: TransientSet | None = None  # the previous processed frame's set
+        self.last_gated = True  # whether that frame was mapped (gate open) or fitted alone
         self.mapped_frames = 0
+
+    @property
+    def decomposition(self) -> bool:
+        return self.cfg.decomposition.enabled
 
     def render(self, world_to_camera: torch.Tensor):
         with torch.no_grad():
             return render(self.field, self.camera, world_to_camera, self.cfg.render)
+
+    def transient_render(self, position: int) -> FieldRender | None:
+        """The transient set of frame `position` rendered in its own view (no grad)."""
+        ts = self.transients.get(position)
+        if ts is None:
+            return None
+        with torch.no_grad():
+            return ts.render(self.camera, self.cfg.render)
+
+    def release_transients(self, keep) -> None:
+        """Free the slots of every frame not in `keep` (positions)."""
+        keep = set(keep)
+        for pos in [p for p in self.transients if p not in keep]:
+            del self.transients[pos]
+
+    def _new_transient_set(self, view: MapView, gated: bool) -> TransientSet | None:
+        """Frame t's set: carried from frame t−1's (camera-attached, see carry_transient_set)
+        while the gate's verdict stays the same, else back-projected from the frame (Eq. 8).
+
+        A change of verdict means the lens state changed — a flush began (the view is water) or
+        ended (the lens was washed) — so the previous frame's artefacts are no prior for this one.
+        """
+        if not self.decomposition or not bool(view.valid.any()):
+            return None
+        d = self.cfg.decomposition
+        carry = self.last_transient is not None and self.last_gated == gated
+        self.last_gated = gated
+        if carry:
+            ts = carry_transient_set(self.last_transient, view.position, view.world_to_camera, d)
+        else:
+            ts = init_transient_set(view.position, view.rgb, view.depth, view.valid, self.camera,
+                                    view.world_to_camera, d, self.rng)
+        self.transients[view.position] = ts
+        self.last_transient = ts
+        return ts
+
+    def _maybe_recycle(self, ts: TransientSet, view: MapView, pred_rgb: torch.Tensor) -> int:
+        d = self.cfg.decomposition
+        if ts.steps % d.recycle_every_iterations:
+            return 0
+        return recycle(ts, self.camera, view.rgb, view.depth, view.valid,
+                       residual_map(pred_rgb, view), d, self.cfg.render, self.rng)
 
     def map_frame(self, view: MapView, window: list[MapView]) -> MapStats:
         c = self.cfg
@@ -83,19 +166,55 @@ class StaticMapper:
             self.field, view.rgb, view.depth, self.camera, view.world_to_camera, c.densify,
             render=before.static if before is not None else None,
         )
-        loss_val = float("nan")
+        self._new_transient_set(view, gated=True)
+        loss_val, recycled = float("nan"), 0
         for _ in range(c.mapping.iterations):
             use_current = not window or self.rng.random() < c.mapping.current_frame_fraction
             target = view if use_current else window[int(self.rng.integers(len(window)))]
+            ts = self.transients.get(target.position) if self.decomposition else None
             self.field.zero_grad()
-            out = render(self.field, self.camera, target.world_to_camera, c.render)
-            loss = mapping_loss(out.rgb, out.depth, target, c.mapping.lambda_rgb,
-                                c.mapping.lambda_depth)
+            if ts is None:
+                out = render(self.field, self.camera, target.world_to_camera, c.render)
+            else:
+                ts.field.zero_grad()
+                out = render([self.field, ts.field], self.camera,
+                             [target.world_to_camera, ts.world_to_camera], c.render)
+            loss = mapping_loss(out, target, c)
             loss.backward()
             self.field.step()
+            if ts is not None:
+                ts.field.step()
+                ts.steps += 1
+                recycled += self._maybe_recycle(ts, target, out.rgb)
             loss_val = float(loss.detach())
         self.mapped_frames += 1
         pruned = 0
         if self.mapped_frames % c.mapping.prune_every_frames == 0:
             pruned = prune(self.field, c.prune)
-        return MapStats(added, pruned, c.mapping.iterations, loss_val)
+        return MapStats(added, pruned, c.mapping.iterations, loss_val, recycled)
+
+    def fit_transient_only(self, view: MapView) -> MapStats:
+        """Gate closed: the static field stays frozen; fit only this frame's transient set over
+        the static render at the (unreliable) pose estimate, colour and w_tr terms only."""
+        c, d = self.cfg, self.cfg.decomposition
+        ts = self._new_transient_set(view, gated=False)
+        iters = c.mapping.iterations if d.transient_only_iterations is None \
+            else d.transient_only_iterations
+        if ts is None or iters == 0:
+            return MapStats(0, 0, 0, float("nan"))
+        static_rgb = self.render(view.world_to_camera).static_rgb  # frozen: rendered once
+        m = view.valid
+        n = m.sum().clamp_min(1)
+        loss_val, recycled = float("nan"), 0
+        for _ in range(iters):
+            ts.field.zero_grad()
+            tr = render_field(ts.field, self.camera, ts.world_to_camera, c.render)
+            rgb = composite(static_rgb, tr)
+            loss = (c.mapping.lambda_rgb * (rgb - view.rgb).abs().sum(-1)[m].sum() / (3 * n)
+                    + d.w_transient * tr.alpha[m].sum() / n)
+            loss.backward()
+            ts.field.step()
+            ts.steps += 1
+            recycled += self._maybe_recycle(ts, view, rgb)
+            loss_val = float(loss.detach())
+        return MapStats(0, 0, iters, loss_val, recycled)

@@ -18,12 +18,19 @@ LOST      the static map is frozen; the pose follows a constant-velocity motion 
 
 With memory.enabled = false the loop is the paper's baseline: every frame is tracked against
 the last keyframe and mapped; no gate, no relocalization.
+
+Decomposition (sec. 3.2): every processed frame gets a transient set — fitted jointly with the
+static field when the frame is mapped, alone over the frozen static render when the gate is
+closed. Its rendered alpha α^t_t weights the matches of the next frame (Eq. 1), and is handed,
+with the transient colour, to the `on_transient` callback (the stage writes the EXR masks). Sets
+live while their frame is in the mapping window.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Protocol
@@ -79,6 +86,17 @@ class FrameLog:
     n_static: int
     path: FramePath
     mapped: bool
+    transient_fraction: float | None = None  # share of pixels with α^t > 0.5 (None: no field)
+
+
+@dataclass(frozen=True)
+class TransientFrame:
+    """The transient field's render of one processed frame, in that frame's view."""
+
+    position: int
+    frame: int  # original frame index
+    alpha: np.ndarray  # (H, W) float32 α^t in [0, 1]
+    rgb: np.ndarray  # (H, W, 3) float32 premultiplied transient colour Î^t
 
 
 @dataclass
@@ -104,7 +122,8 @@ class _Candidate:
 
 class SlamSystem:
     def __init__(self, cfg: EndoMDConfig, K: np.ndarray, width: int, height: int,
-                 matcher: MatcherLike, device: torch.device | None = None):
+                 matcher: MatcherLike, device: torch.device | None = None,
+                 on_transient: Callable[[TransientFrame], None] | None = None):
         self.cfg = cfg
         self.K = np.asarray(K, np.float64)
         self.matcher = matcher
@@ -126,7 +145,9 @@ class SlamSystem:
         self.prev: tuple[MatchImage, DepthView] | None = None
         self.window: deque[MapView] = deque(maxlen=max(cfg.mapping.window_keyframes, 1))
         self.keyframe_positions: list[int] = []
-        self.transient_alpha_prev: np.ndarray | None = None  # from the transient field (issue 5)
+        # α^t of the previous frame, rendered in its view (Eq. 1); None until the field exists
+        self.transient_alpha_prev: np.ndarray | None = None
+        self.on_transient = on_transient
 
     # -- helpers ------------------------------------------------------------------------------
     def _track(self, ref_img: MatchImage, ref_depth: DepthView, img: MatchImage,
@@ -182,15 +203,34 @@ class SlamSystem:
                 or np.linalg.norm(rel[:3, 3]) > t.keyframe_max_translation_mm
                 or rotation_angle_deg(rel[:3, :3]) > t.keyframe_max_rotation_deg)
 
-    def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool) -> float:
+    def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool, static: bool
+             ) -> tuple[float, float | None]:
+        """Map the frame (static + its transient set) or, when `static` is False, fit only its
+        transient set; then hand on its transient render. Returns (ms, transient fraction)."""
         t0 = time.perf_counter()
-        view = MapView.from_numpy(f.rgb, f.depth, f.valid, pose, self.device)
-        self.mapper.map_frame(view, list(self.window))
-        if is_keyframe and self.cfg.mapping.window_keyframes > 0:
-            self.window.append(view)
+        view = MapView.from_numpy(f.rgb, f.depth, f.valid, pose, self.device, f.position)
+        if static:
+            self.mapper.map_frame(view, list(self.window))
+            if is_keyframe and self.cfg.mapping.window_keyframes > 0:
+                self.window.append(view)
+        else:
+            self.mapper.fit_transient_only(view)
+        fraction = self._transient_out(f)
+        self.mapper.release_transients(v.position for v in self.window)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
-        return (time.perf_counter() - t0) * 1000.0
+        return (time.perf_counter() - t0) * 1000.0, fraction
+
+    def _transient_out(self, f: Frame) -> float | None:
+        tr = self.mapper.transient_render(f.position)
+        if tr is None:
+            return None
+        alpha = tr.alpha.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
+        self.transient_alpha_prev = alpha
+        if self.on_transient is not None:
+            rgb = tr.rgb.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
+            self.on_transient(TransientFrame(f.position, f.index, alpha, rgb))
+        return float((alpha > 0.5).mean())
 
     def _track_map_view(self, pose: np.ndarray, img: MatchImage, dv: DepthView) -> _Candidate:
         """Render the static map at `pose` and align the frame's depth to the rendered depth
@@ -300,12 +340,15 @@ class SlamSystem:
                 self.lost_since = idx
         track_ms = (time.perf_counter() - t0) * 1000.0
         mapped = ok or not memory
-        map_ms = self._map(f, pose, is_kf) if mapped else 0.0
+        map_ms, fraction = 0.0, None
+        if mapped or self.mapper.decomposition:
+            map_ms, fraction = self._map(f, pose, is_kf, static=mapped)
         self.prev = (img, dv)
         log = FrameLog(
             frame=f.index, position=f.position, gate=ok, rho=float(rho), n_valid=int(n_valid),
             relocalized=reloc, keyframe=is_kf, track_ms=track_ms, map_ms=map_ms,
             n_static=len(self.mapper.field), path=path, mapped=mapped,
+            transient_fraction=fraction,
         )
         self.logs.append(log)
         return log
@@ -358,9 +401,10 @@ class SlamSystem:
 
 def run_sequence(frames, cfg: EndoMDConfig, K: np.ndarray, width: int, height: int,
                  matcher: MatcherLike, device: torch.device | None = None,
-                 progress=None) -> SlamResult:
+                 progress=None, on_transient: Callable[[TransientFrame], None] | None = None
+                 ) -> SlamResult:
     """Run the loop over an iterable of Frames (e.g. a FrameStore)."""
-    system = SlamSystem(cfg, K, width, height, matcher, device)
+    system = SlamSystem(cfg, K, width, height, matcher, device, on_transient)
     n = len(frames) if hasattr(frames, "__len__") else None
     for i, f in enumerate(frames):
         log = system.process(f)

@@ -102,13 +102,23 @@ def overlap_count(cur: DepthView, ref: DepthView, T_cur_to_ref: np.ndarray, K: n
 
 
 def transient_weights(uv: np.ndarray, alpha_t: np.ndarray | None, gamma: float) -> np.ndarray:
-    """m(u) = max(1 − α^t(u), 0)^γ at the pixels uv; ones before the transient field exists."""
+    """m(u) = max(1 − α^t(u), 0)^γ at the pixels uv; ones before the transient field exists.
+
+    Floored at MIN_TRANSIENT_WEIGHT: the weighted solve is invariant to a common scale, so a
+    frame whose predecessor was covered entirely (the last frame of a flush) is solved with
+    near-uniform weights instead of not at all, while any pixel the field marks as transient
+    still counts for nothing beside an unmasked one.
+    """
     if alpha_t is None:
         return np.ones(len(uv))
     h, w = alpha_t.shape
     u = np.clip(np.rint(uv[:, 0]).astype(np.intp), 0, w - 1)
     v = np.clip(np.rint(uv[:, 1]).astype(np.intp), 0, h - 1)
-    return np.maximum(1.0 - alpha_t[v, u].astype(np.float64), 0.0) ** gamma
+    m = np.maximum(1.0 - alpha_t[v, u].astype(np.float64), 0.0) ** gamma
+    return np.maximum(m, MIN_TRANSIENT_WEIGHT)
+
+
+MIN_TRANSIENT_WEIGHT = 1e-6
 
 
 def track(

@@ -1,0 +1,223 @@
+"""The transient field (paper sec. 3.2, Eq. 8–9): one fixed-capacity Gaussian set per frame.
+
+Lens drops and debris are attached to the camera, so no other view can confirm them: a frame's
+transient set is rendered only in that frame's view, composited over the static render (Eq. 6),
+and absorbs what the multi-view-consistent static field cannot explain there. Each set holds
+exactly N_t Gaussians for as long as its frame is mapped (the current frame and the keyframes of
+the mapping window); the slots of a frame that leaves the window are released.
+
+Initialisation (Eq. 8): N_t valid-depth pixels drawn with the run's generator are back-projected
+to world coordinates with the frame's colour and a small opacity, and sized so the set can cover
+the frame. Maintenance (Eq. 9): the activity a_i of a transient Gaussian is its total blending
+weight over its frame in pixels (Σ_u w_i(u), exactly the gradient of the rendered colour sum with
+respect to its colour); slots with a_i < τ_act are recycled on a fixed schedule — some duplicate
+the most active Gaussians (a copy beside each), the rest are re-sampled at the pixels the
+composite explains worst — so the set stays at N_t and its Adam state stays aligned
+(`reset_gaussians` zeroes the moments of the rows it overwrites).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from endomd_batch.config.models import DecompositionSettings
+from endomd_batch.errors import InputError
+from endomd_batch.splat import Camera, GaussianField
+from endomd_batch.splat.field import reset_gaussians
+from endomd_batch.splat.render import FieldRender, render_field
+from endomd_batch.splat.settings import RenderSettings
+
+
+@dataclass
+class TransientSet:
+    """The transient Gaussians of one frame and how far they have been optimised."""
+
+    position: int  # frame-store position of the frame the set belongs to
+    field: GaussianField
+    world_to_camera: torch.Tensor  # (4, 4): the only view the set is rendered in
+    steps: int = 0  # optimisation steps taken (the recycling schedule counts these)
+    recycled: int = 0  # slots recycled so far
+
+    def render(self, camera: Camera, settings: RenderSettings) -> FieldRender:
+        return render_field(self.field, camera, self.world_to_camera, settings)
+
+    def state_dict(self) -> dict:
+        return {"position": self.position, "field": self.field.state_dict(),
+                "world_to_camera": self.world_to_camera.detach().clone(),
+                "steps": self.steps, "recycled": self.recycled}
+
+    @classmethod
+    def from_state_dict(cls, state: dict, settings: DecompositionSettings) -> TransientSet:
+        return cls(position=int(state["position"]),
+                   field=GaussianField.from_state_dict(state["field"], settings.field),
+                   world_to_camera=state["world_to_camera"].clone(),
+                   steps=int(state["steps"]), recycled=int(state["recycled"]))
+
+
+def sample_pixels(valid: torch.Tensor, n: int, rng: np.random.Generator,
+                  weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(v, u) of n valid pixels: without replacement while there are enough, weighted by
+    `weights` (e.g. the composite's residual) when given. Raises when no pixel is valid."""
+    flat = valid.reshape(-1).nonzero().squeeze(1).cpu().numpy()
+    if flat.size == 0:
+        raise InputError("a transient set needs at least one pixel with valid depth")
+    p = None
+    if weights is not None:
+        w = weights.detach().reshape(-1)[torch.from_numpy(flat).to(weights.device)]
+        w = w.double().clamp_min(0).cpu().numpy()
+        if w.sum() > 0:
+            p = w / w.sum()
+            # weighted draws without replacement need enough non-zero weights
+            replace = int((p > 0).sum()) < n
+        else:
+            replace = flat.size < n
+    else:
+        replace = flat.size < n
+    pick = rng.choice(flat.size, size=n, replace=replace, p=p)
+    idx = torch.from_numpy(flat[np.sort(pick)]).to(valid.device)
+    w_img = valid.shape[1]
+    return idx // w_img, idx % w_img
+
+
+def initial_scale_mm(depth_mm: torch.Tensor, camera: Camera, n: int,
+                     settings: DecompositionSettings) -> torch.Tensor:
+    """One sigma in mm at each depth: `scale_factor` × the mean spacing (px) of n samples spread
+    over the frame, so the set can cover the frame at any N_t and resolution."""
+    spacing_px = math.sqrt(camera.width * camera.height / n)
+    return settings.scale_factor * spacing_px * depth_mm / camera.focal_mean
+
+
+def backproject(v: torch.Tensor, u: torch.Tensor, depth_mm: torch.Tensor, camera: Camera,
+                world_to_camera: torch.Tensor) -> torch.Tensor:
+    """World coordinates of pixels (v, u) at their depth: T_t^{-1}(D(u) K^{-1} ū) (Eq. 8)."""
+    z = depth_mm[v, u]
+    x = (u.to(z.dtype) - camera.cx) / camera.fx * z
+    y = (v.to(z.dtype) - camera.cy) / camera.fy * z
+    p_cam = torch.stack([x, y, z], 1)
+    R, t = world_to_camera[:3, :3].to(z.dtype), world_to_camera[:3, 3].to(z.dtype)
+    return (p_cam - t) @ R
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+def new_params(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
+               camera: Camera, world_to_camera: torch.Tensor, n_total: int,
+               settings: DecompositionSettings) -> dict[str, torch.Tensor]:
+    """Parameters of transient Gaussians at pixels (v, u): on the surface, the frame's colour,
+    the small initial opacity."""
+    z = depth_mm[v, u]
+    n = v.numel()
+    params = {
+        "means": backproject(v, u, depth_mm, camera, world_to_camera),
+        "log_scales": initial_scale_mm(z, camera, n_total, settings).log().unsqueeze(1),
+        "logit_opacities": torch.full((n,), _logit(settings.initial_opacity),
+                                      device=z.device, dtype=z.dtype),
+        "colors": rgb[v, u].to(z.dtype),
+    }
+    if not settings.field.isotropic:
+        params["log_scales"] = params["log_scales"].expand(n, 3).contiguous()
+        q = torch.zeros(n, 4, device=z.device, dtype=z.dtype)
+        q[:, 0] = 1.0
+        params["quats"] = q
+    return params
+
+
+def init_transient_set(position: int, rgb: torch.Tensor, depth_mm: torch.Tensor,
+                       valid: torch.Tensor, camera: Camera, world_to_camera: torch.Tensor,
+                       settings: DecompositionSettings, rng: np.random.Generator) -> TransientSet:
+    """A frame's N_t transient Gaussians, back-projected from valid pixels drawn uniformly (Eq. 8)."""
+    n = settings.transient_per_frame
+    v, u = sample_pixels(valid, n, rng)
+    w2c = world_to_camera.detach()
+    params = new_params(v, u, rgb, depth_mm, camera, w2c, n, settings)
+    return TransientSet(position, GaussianField(params, settings.field), w2c.clone())
+
+
+def carry_transient_set(prev: TransientSet, position: int, world_to_camera: torch.Tensor,
+                        settings: DecompositionSettings) -> TransientSet:
+    """Frame t's set warm-started from frame t−1's: lens artefacts are fixed to the camera, so
+    the previous set's Gaussians keep their camera coordinates (mean, size, opacity, colour) and
+    thus their pixels; Adam starts afresh. Slots whose artefact has gone lose their contribution
+    under w_tr and are recycled (Eq. 9) — the 'stale artifacts' the maintenance removes."""
+    w2c = world_to_camera.detach()
+    # world point in t−1 → camera t−1 → the same camera point in t → world
+    move = torch.linalg.inv(w2c) @ prev.world_to_camera
+    params = {k: v.detach().clone() for k, v in prev.field.params.items()}
+    params["means"] = params["means"] @ move[:3, :3].T.to(params["means"]) + move[:3, 3].to(
+        params["means"])
+    if "quats" in params:  # rotate with the camera: q ← q_move ⊗ q
+        from endomd_batch.geometry.se3 import quat_wxyz_from_matrix
+
+        qm = torch.as_tensor(quat_wxyz_from_matrix(move[:3, :3].double().cpu().numpy()),
+                             dtype=params["quats"].dtype, device=params["quats"].device)
+        params["quats"] = _quat_mul(qm.expand_as(params["quats"]), params["quats"])
+    return TransientSet(position, GaussianField(params, settings.field), w2c.clone())
+
+
+def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def activity(ts: TransientSet, camera: Camera, settings: RenderSettings) -> torch.Tensor:
+    """a_i (Eq. 9): each Gaussian's total blending weight over its frame, in pixels.
+
+    rgb = Σ_i w_i(u) c_i per pixel and channel, so ∂(Σ rgb)/∂c_i = 3 Σ_u w_i(u): one backward
+    pass of the set's own render (N_t Gaussians: cheap) gives every Gaussian's contribution.
+    """
+    colors = ts.field.params["colors"]
+    ts.field.zero_grad()
+    out = ts.render(camera, settings)
+    (grad,) = torch.autograd.grad(out.rgb.sum(), colors, allow_unused=True)
+    if grad is None:  # nothing reached the image
+        return torch.zeros(len(ts.field), device=colors.device)
+    return grad.detach().sum(1) / 3.0
+
+
+def recycle(ts: TransientSet, camera: Camera, rgb: torch.Tensor, depth_mm: torch.Tensor,
+            valid: torch.Tensor, residual: torch.Tensor, settings: DecompositionSettings,
+            render_settings: RenderSettings, rng: np.random.Generator) -> int:
+    """Replace the inactive Gaussians of a set in place (Eq. 9); returns how many.
+
+    `residual`: (H, W) per-pixel error of the composite against the frame; re-sampled slots go
+    where it is largest (drawn in proportion to it). Duplicates are copies of the most active
+    Gaussians, offset by one sigma in a random direction, each sharing its source's opacity.
+    """
+    a = activity(ts, camera, render_settings)
+    inactive = (a < settings.activity_min_px).nonzero().squeeze(1)
+    k = inactive.numel()
+    if k == 0:
+        return 0
+    f = ts.field
+    n_dup = min(int(round(settings.recycle_duplicate_fraction * k)), len(f) - k)
+    n_new = k - n_dup
+    values: dict[str, list[torch.Tensor]] = {name: [] for name in f.params}
+    if n_dup > 0:
+        src = torch.argsort(a, descending=True, stable=True)[:n_dup]
+        dirs = torch.from_numpy(rng.standard_normal((n_dup, 3))).to(f.means)
+        dirs = dirs / dirs.norm(dim=1, keepdim=True).clamp_min(1e-9)
+        sigma = f.log_scales.detach()[src].exp().mean(1, keepdim=True)
+        for name, p in f.params.items():
+            val = p.detach()[src].clone()
+            if name == "means":
+                val = val + dirs * sigma
+            values[name].append(val)
+    if n_new > 0:
+        v, u = sample_pixels(valid, n_new, rng, weights=residual)
+        fresh = new_params(v, u, rgb, depth_mm, camera, ts.world_to_camera,
+                           settings.transient_per_frame, settings)
+        for name in f.params:
+            values[name].append(fresh[name].to(f.dtype))
+    reset_gaussians(f, inactive, {name: torch.cat(vals) for name, vals in values.items()})
+    ts.recycled += k
+    return k

@@ -1,0 +1,260 @@
+"""The transient field (Eq. 6–9): initialisation, separation objective, recycling, transient-only
+fitting, carrying between frames, the EXR masks, and a debris blob on a tiny moving scene."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from endomd_batch.config import load_config
+from endomd_batch.data.framestore import Frame
+from endomd_batch.export.exr import read_alpha_exr, write_alpha_exr
+from endomd_batch.matching.dis import DISMatcher
+from endomd_batch.slam.mapper import MapView, StaticMapper, composite, mapping_loss
+from endomd_batch.slam.system import SlamSystem
+from endomd_batch.slam.tracker import MIN_TRANSIENT_WEIGHT, transient_weights
+from endomd_batch.slam.transient import (
+    activity,
+    carry_transient_set,
+    init_transient_set,
+    recycle,
+)
+from endomd_batch.splat import Camera, render
+
+W, H, F = 80, 64, 64.0
+K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1.0]])
+PLANE_Z = 40.0
+STEP_MM = 0.6  # lateral camera motion per frame (≈ 1 px)
+
+
+def _cfg(*extra: str):
+    return load_config(None, ["device=cpu", "render.backend=torch", "mapping.iterations=6",
+                              "decomposition.transient_per_frame=120", *extra])
+
+
+def plane_frame(i: int, blob: bool) -> Frame:
+    """Frame i of a textured fronto-parallel plane seen by a camera moving along +x; optionally an
+    opaque green disc fixed on the lens (image centre-left, radius 11 px)."""
+    vv, uu = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    xw = (uu - K[0, 2]) / F * PLANE_Z + STEP_MM * i
+    yw = (vv - K[1, 2]) / F * PLANE_Z
+    rgb = np.stack([150 + 80 * np.sin(xw * 0.35) * np.cos(yw * 0.3),
+                    90 + 50 * np.sin(yw * 0.45 + 1.0),
+                    80 + 60 * np.cos(xw * 0.25 - yw * 0.2)], -1)
+    if blob:
+        disc = blob_mask()
+        rgb[disc] = (20, 200, 40)
+    depth = np.full((H, W), PLANE_Z, np.float32)
+    return Frame(i, i, rgb.clip(0, 255).astype(np.uint8), depth, np.ones((H, W), bool))
+
+
+def blob_mask() -> np.ndarray:
+    vv, uu = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    return (uu - 28) ** 2 + (vv - 30) ** 2 < 11**2
+
+
+def pose(i: int) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = STEP_MM * i
+    return T
+
+
+def view(i: int, blob: bool = False) -> MapView:
+    f = plane_frame(i, blob)
+    return MapView.from_numpy(f.rgb, f.depth, f.valid, pose(i), torch.device("cpu"), i)
+
+
+@pytest.fixture
+def camera() -> Camera:
+    return Camera.from_K(K, W, H)
+
+
+def test_initialisation_backprojects_valid_pixels_onto_the_surface(camera, one_torch_thread):
+    cfg = _cfg()
+    v = view(3)
+    v.valid[:, :10] = False  # a blind band: no transient may start there
+    ts = init_transient_set(3, v.rgb, v.depth, v.valid, camera, v.world_to_camera,
+                            cfg.decomposition, np.random.default_rng(0))
+    assert len(ts.field) == cfg.decomposition.transient_per_frame
+    means = ts.field.means.detach().double()
+    cam = means @ v.world_to_camera[:3, :3].double().T + v.world_to_camera[:3, 3].double()
+    assert torch.allclose(cam[:, 2], torch.full_like(cam[:, 2], PLANE_Z), atol=1e-4)
+    u = cam[:, 0] / cam[:, 2] * F + K[0, 2]
+    assert float(u.min()) >= 10 - 1e-3  # only valid pixels were sampled
+    assert torch.allclose(ts.field.opacities().detach(), torch.full((len(ts.field),), 0.05), atol=1e-6)
+    # colours are the frame's at the sampled pixels
+    px = torch.round(u).long(), torch.round(cam[:, 1] / cam[:, 2] * F + K[1, 2]).long()
+    assert torch.allclose(ts.field.colors, v.rgb[px[1], px[0]], atol=1e-6)
+
+
+def test_composite_is_eq6_and_the_loss_has_the_separation_terms(camera, one_torch_thread):
+    cfg = _cfg()
+    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    v = view(0)
+    mapper.map_frame(v, [])
+    ts = mapper.transients[0]
+    out = render([mapper.field, ts.field], camera, [v.world_to_camera, ts.world_to_camera],
+                 cfg.render)
+    assert torch.allclose(out.rgb, composite(out.static_rgb, out.transient), atol=1e-6)
+    base = _cfg("decomposition.w_transient=0", "decomposition.w_background=0")
+    m = v.valid
+    extra = float((mapping_loss(out, v, cfg) - mapping_loss(out, v, base)).detach())
+    want = 0.01 * float(out.transient.alpha[m].mean()) + 0.01 * float((1 - out.alpha[m]).mean())
+    assert extra == pytest.approx(want, rel=1e-4)
+
+
+def test_separation_gradients_push_transient_alpha_down_and_static_alpha_up(camera,
+                                                                           one_torch_thread):
+    """Where the static field already explains the frame, only Eq. 7's separation terms act:
+    descent lowers every transient opacity and raises the static ones."""
+    cfg = _cfg("mapping.lambda_rgb=0", "mapping.lambda_depth=0")
+    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    v = view(0)
+    mapper.map_frame(v, [])
+    ts = mapper.transients[0]
+    mapper.field.zero_grad()
+    ts.field.zero_grad()
+    out = render([mapper.field, ts.field], camera, [v.world_to_camera, ts.world_to_camera],
+                 cfg.render)
+    mapping_loss(out, v, cfg).backward()
+    g_t = ts.field.params["logit_opacities"].grad
+    g_s = mapper.field.params["logit_opacities"].grad
+    visible_t = g_t != 0
+    assert visible_t.float().mean() > 0.9
+    assert bool((g_t[visible_t] > 0).all())  # gradient descent lowers α^t
+    visible_s = g_s != 0
+    assert visible_s.float().mean() > 0.5
+    assert bool((g_s[visible_s] < 0).all())  # and raises α^s
+
+
+def test_recycling_keeps_the_count_and_the_optimizer_state_aligned(camera, one_torch_thread):
+    cfg = _cfg()
+    d = cfg.decomposition
+    rng = np.random.default_rng(1)
+    v = view(0)
+    ts = init_transient_set(0, v.rgb, v.depth, v.valid, camera, v.world_to_camera, d, rng)
+    # one Adam step so that every row has moments, then silence a third of the slots
+    ts.field.zero_grad()
+    r = ts.render(camera, cfg.render)
+    r.rgb.sum().backward()
+    ts.field.step()
+    dead = torch.arange(0, len(ts.field), 3)
+    with torch.no_grad():
+        ts.field.params["logit_opacities"][dead] = -30.0
+    a = activity(ts, camera, cfg.render)
+    assert bool((a[dead] < d.activity_min_px).all())
+    before = {k: ts.field.moments(k)["exp_avg"].clone() for k in ts.field.params}
+    residual = torch.zeros(H, W)
+    residual[40:50, 50:60] = 1.0  # re-sampled slots must land here
+    n = recycle(ts, camera, v.rgb, v.depth, v.valid, residual, d, cfg.render, rng)
+    inactive = a < d.activity_min_px
+    assert n == int(inactive.sum()) > 0
+    assert len(ts.field) == d.transient_per_frame
+    for k, p in ts.field.params.items():
+        mom = ts.field.moments(k)
+        assert mom["exp_avg"].shape == p.shape and mom["exp_avg_sq"].shape == p.shape
+        assert bool((mom["exp_avg"][inactive] == 0).all())  # recycled rows start afresh
+        assert torch.equal(mom["exp_avg"][~inactive], before[k][~inactive])
+    # the re-sampled half sits in the residual window, the duplicated half next to active ones
+    cam = ts.field.means.detach()[inactive]
+    u = cam[:, 0] / cam[:, 2] * F + K[0, 2]
+    in_window = (u >= 49.5) & (u <= 60.5)
+    assert int(in_window.sum()) >= n - round(d.recycle_duplicate_fraction * n)
+    assert bool((activity(ts, camera, cfg.render)[inactive] > 0).all())
+
+
+def test_carried_set_keeps_its_pixels_and_is_an_independent_copy(camera, one_torch_thread):
+    cfg = _cfg()
+    d = cfg.decomposition
+    a, b = view(0), view(5)
+    ts_a = init_transient_set(0, a.rgb, a.depth, a.valid, camera, a.world_to_camera, d,
+                              np.random.default_rng(0))
+    ts_b = carry_transient_set(ts_a, 5, b.world_to_camera, d)
+    ra, rb = ts_a.render(camera, cfg.render), ts_b.render(camera, cfg.render)
+    assert torch.allclose(ra.alpha, rb.alpha, atol=1e-5)  # camera-attached: same pixels
+    assert torch.allclose(ra.rgb, rb.rgb, atol=1e-5)
+    assert not torch.allclose(ts_a.field.means, ts_b.field.means)  # but other world points
+    with torch.no_grad():
+        ts_a.field.params["logit_opacities"].fill_(5.0)
+    assert torch.allclose(ts_b.render(camera, cfg.render).alpha, rb.alpha)
+
+
+def test_gate_closed_fits_only_the_transient_set(camera, one_torch_thread):
+    cfg = _cfg()
+    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper.map_frame(view(0), [])
+    frozen = {k: v.detach().clone() for k, v in mapper.field.params.items()}
+    stats = mapper.fit_transient_only(view(1, blob=True))
+    assert stats.iterations == cfg.mapping.iterations
+    for k, v in mapper.field.params.items():
+        assert torch.equal(v.detach(), frozen[k])
+    tr = mapper.transient_render(1)
+    disc = torch.from_numpy(blob_mask())
+    assert float(tr.alpha[disc].mean()) > float(tr.alpha[~disc].mean()) + 0.2
+
+
+def test_transient_weights_are_floored_for_a_fully_covered_frame():
+    uv = np.array([[1.0, 1.0], [3.0, 2.0]])
+    m = transient_weights(uv, np.ones((4, 5), np.float32), 2.0)
+    assert np.all(m == MIN_TRANSIENT_WEIGHT)
+    m = transient_weights(uv, np.zeros((4, 5), np.float32), 2.0)
+    assert np.all(m == 1.0)
+
+
+def test_exr_masks_round_trip_through_openexr_and_opencv(tmp_path):
+    rng = np.random.default_rng(0)
+    alpha = rng.random((33, 47)).astype(np.float32)
+    path = tmp_path / "transient" / "0042.exr"
+    write_alpha_exr(path, alpha)
+    assert np.array_equal(read_alpha_exr(path), alpha)
+    os.environ["OPENCV_IO_ENABLE_OPENEXR"] = "1"  # read at decode time by OpenCV's codec
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert img is not None and img.dtype == np.float32 and np.array_equal(img, alpha)
+    assert [p.name for p in path.parent.iterdir()] == ["0042.exr"]  # no temporary left behind
+    (tmp_path / "bad.exr").write_bytes(b"not an exr")
+    with pytest.raises(Exception, match="not a readable EXR"):
+        read_alpha_exr(tmp_path / "bad.exr")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("decomposition", [True, False])
+def test_debris_blob_goes_to_the_transient_field_not_the_static_map(decomposition,
+                                                                    one_torch_thread):
+    """A large opaque blob on the lens from frame 4 on, the scene sliding under it: with the
+    decomposition the transient alpha covers the blob and the static map under it keeps the
+    plane's colours; without it the static map takes the blob's colour."""
+    cfg = _cfg(f"decomposition.enabled={str(decomposition).lower()}", "memory.enabled=false",
+               "mapping.iterations=10")
+    frames_out = []
+    system = SlamSystem(cfg, K, W, H, DISMatcher(), torch.device("cpu"),
+                        on_transient=frames_out.append)
+    n = 18
+    for i in range(n):
+        system.process(plane_frame(i, blob=i >= 4))
+    res = system.result()
+    disc = blob_mask()
+    if decomposition:
+        assert len(frames_out) == n
+        ious = []
+        for tf in frames_out[8:]:
+            pred = tf.alpha > 0.5
+            ious.append((pred & disc).sum() / (pred | disc).sum())
+        assert np.mean(ious) >= 0.5
+    else:
+        assert frames_out == []
+    # the static map rendered at the last pose, under the blob, against the clean plane
+    w2c = torch.from_numpy(np.linalg.inv(res.poses[-1])).float()
+    with torch.no_grad():
+        static = render(res.mapper.field, Camera.from_K(K, W, H), w2c, cfg.render).static_rgb
+    clean = plane_frame(n - 1, blob=False).rgb.astype(np.float32) / 255
+    err = np.abs(static.numpy() - clean).mean(-1)[disc].mean()
+    green = static.numpy()[disc][:, 1].mean() - static.numpy()[disc][:, 0].mean()
+    if decomposition:
+        assert err < 0.08
+    else:
+        assert green > 0.0  # the baseline paints the blob into the map
