@@ -1,0 +1,75 @@
+"""Local worker queue: worker planning, and stage skipping by input/config hashes (slow part:
+real worker processes on one tiny sequence)."""
+
+import pytest
+from cohortfactory import make_dataset, write_cohort
+
+from endomd_batch.batch.cohort import RunOptions, run_cohort
+from endomd_batch.batch.ledger import Ledger
+from endomd_batch.batch.manifest import load_manifest
+from endomd_batch.batch.workers import parse_devices, plan_workers, usable_cores
+from endomd_batch.errors import ConfigError
+
+
+def test_cpu_workers_share_the_cores_and_gpus_get_one_worker_each():
+    cores = usable_cores()
+    plans = plan_workers(["cpu"], 2)
+    assert [p.device for p in plans] == ["cpu", "cpu"]
+    assert all(p.threads == max(1, cores // 2) for p in plans)
+    assert len({p.name for p in plans}) == 2
+    gpus = plan_workers(parse_devices("cuda:0,cuda:1"), None)
+    assert [p.device for p in gpus] == ["cuda:0", "cuda:1"]
+
+
+def test_bad_device_lists_are_config_errors():
+    with pytest.raises(ConfigError, match="'gpu0'"):
+        parse_devices("cuda:0,gpu0")
+    with pytest.raises(ConfigError, match="no device"):
+        parse_devices(" , ")
+
+
+def _outcomes(root, seq):
+    with Ledger(root / "ledger.sqlite") as led:
+        return {r.stage: (r.state, r.outcome) for r in led.jobs([seq])}
+
+
+@pytest.mark.slow
+def test_stages_rerun_only_when_their_inputs_or_settings_change(tmp_path):
+    (seq,) = make_dataset(tmp_path / "data", 1, frames=8)
+    m = load_manifest(write_cohort(tmp_path, tmp_path / "data", [seq], extra={"retries": 0}))
+    root, out = m.output_root, m.output_root / seq
+    opts = RunOptions(workers=1, devices="cpu")
+
+    def run(*overrides):
+        (o,) = run_cohort(m, list(overrides), log=lambda s: None, options=opts)
+        assert o.ok, o.message
+        return _outcomes(root, seq)
+
+    assert set(run().values()) == {("done", "ran")}
+    mesh = (out / "mesh.ply").read_bytes()
+    traj = (out / "trajectory.txt").stat().st_mtime_ns
+    assert set(run().values()) == {("done", "unchanged")}
+    # a mesh setting reruns the export and the evaluation, never the SLAM
+    got = run("export.voxel_mm=1.5", "export.trunc_mm=5")
+    assert got["slam"] == ("done", "unchanged") and got["match"] == ("done", "unchanged")
+    assert got["export"] == ("done", "ran") and got["evaluate"] == ("done", "ran")
+    assert (out / "mesh.ply").read_bytes() != mesh
+    assert (out / "trajectory.txt").stat().st_mtime_ns == traj
+    # a deleted output is redone, the rest stays
+    (out / "frames.csv").unlink()
+    got = run("export.voxel_mm=1.5", "export.trunc_mm=5")
+    assert got["slam"] == ("done", "ran") and got["ingest"] == ("done", "unchanged")
+    assert (out / "frames.csv").is_file()
+    # `export` rebuilds the mesh from the saved state alone (no SLAM, no ledger needed)
+    from typer.testing import CliRunner
+
+    from endomd_batch.cli.app import _register, app
+
+    _register()
+    before = (out / "mesh.ply").read_bytes()
+    slam_outputs = {n: (out / n).read_bytes() for n in ("trajectory.txt", "static_gaussians.ply")}
+    r = CliRunner().invoke(app, ["export", str(root), "--set", "export.voxel_mm=2",
+                                 "--set", "export.trunc_mm=6"])
+    assert r.exit_code == 0, r.output
+    assert (out / "mesh.ply").read_bytes() != before
+    assert all((out / n).read_bytes() == b for n, b in slam_outputs.items())
