@@ -15,14 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from endomd_batch.atomic import write_text_atomic
+from endomd_batch.batch.checkpoints import CheckpointStore, result_config_hash
 from endomd_batch.config import EndoMDConfig, config_to_yaml
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.export.frames_csv import write_frames_csv
-from endomd_batch.export.transient import MASK_DIR, TransientWriter
+from endomd_batch.export.transient import TransientWriter, remove_transient_outputs
 from endomd_batch.export.tum import write_tum
 from endomd_batch.matching.cache import CachedMatcher
 from endomd_batch.matching.registry import build_matcher
-from endomd_batch.slam.system import SlamResult, run_sequence
+from endomd_batch.slam.system import SlamResult, SlamSystem
 from endomd_batch.splat.ply import write_ply
 
 
@@ -34,6 +35,8 @@ class SlamStageResult:
     n_static: int
     n_keyframes: int
     matcher_pairs_computed: int
+    resumed_from: int | None = None  # frames processed at the checkpoint the run resumed from
+    notes: tuple[str, ...] = ()  # checkpoints skipped and why
 
 
 def store_hash(store: FrameStore) -> str:
@@ -57,35 +60,62 @@ def write_slam_outputs(out_dir: Path, store: FrameStore, result: SlamResult,
 
 
 def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
-                   progress: Callable[[int, int | None, object], None] | None = None
+                   progress: Callable[[int, int | None, object], None] | None = None,
+                   resume: bool = True, report: Callable[[str], None] | None = None,
                    ) -> SlamStageResult:
+    """Run the SLAM over a frame store and write the sequence's outputs.
+
+    Every `checkpoint.every_frames` frames the complete state goes to `<out_dir>/checkpoints/`
+    (with the transient rows processed so far); with `resume`, a run finds the newest checkpoint
+    of the same frame store and configuration and continues from it, giving the same result as an
+    uninterrupted run. `report` receives a line for every checkpoint that could not be used.
+    """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
+    notes: list[str] = []
+
+    def note(msg: str) -> None:
+        notes.append(msg)
+        if report is not None:
+            report(msg)
+
     with FrameStore(store_path) as store:
-        matcher = CachedMatcher.open(build_matcher(cfg.matching), store_path, store_hash(store))
-        _remove_transient_outputs(out_dir)  # a fresh run: no earlier run's masks stay behind
-        writer = (TransientWriter(out_dir, store.width, store.height)
-                  if cfg.decomposition.enabled else None)
+        sh = store_hash(store)
+        ckpts = CheckpointStore(out_dir, sh, result_config_hash(cfg), cfg.checkpoint.keep)
+        matcher = CachedMatcher.open(build_matcher(cfg.matching), store_path, sh)
+        writer = None
         try:
-            result = run_sequence(store, cfg, store.K, store.width, store.height, matcher,
-                                  progress=progress, on_transient=writer)
+            system = SlamSystem(cfg, store.K, store.width, store.height, matcher)
+            loaded = ckpts.load_latest(note) if resume else None
+            start = 0
+            if loaded is not None:
+                system.load_state_dict(loaded.state, store.frame)
+                start = loaded.n_processed
+            else:
+                ckpts.clear()
+            if cfg.decomposition.enabled:
+                writer = TransientWriter(out_dir, store.width, store.height, resume_at=start)
+                system.on_transient = writer
+            else:
+                remove_transient_outputs(out_dir)
+            n = len(store)
+            every = cfg.checkpoint.every_frames
+            for pos in range(start, n):
+                log = system.process(store.frame(pos))
+                done = pos + 1
+                if progress is not None:
+                    progress(done, n, log)
+                if every and done % every == 0 and done < n:
+                    if writer is not None:
+                        writer.commit(done)
+                    ckpts.save(done, system.state_dict())
             if writer is not None:
-                writer.finish()
+                writer.finish(n)
+            result = system.result()
         finally:
             matcher.close()
-            if writer is not None:
-                writer.close()
         write_slam_outputs(out_dir, store, result, cfg)
     return SlamStageResult(out_dir, len(result.logs), time.perf_counter() - t0,
                            len(result.mapper.field), len(result.keyframes),
-                           matcher.computed_pairs)
-
-
-def _remove_transient_outputs(out_dir: Path) -> None:
-    """A run without the transient field must not leave an earlier run's masks beside its map."""
-    import shutil
-
-    from endomd_batch.export.transient import RENDERS_NAME
-
-    shutil.rmtree(out_dir / MASK_DIR, ignore_errors=True)
-    (out_dir / RENDERS_NAME).unlink(missing_ok=True)
+                           matcher.computed_pairs, loaded.n_processed if loaded else None,
+                           tuple(notes))

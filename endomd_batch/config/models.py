@@ -308,6 +308,15 @@ class DecompositionSettings(Section):
     )
 
 
+class CheckpointSettings(Section):
+    """Complete SLAM state written during a run, so an interrupted run resumes exactly."""
+
+    every_frames: int = Field(
+        25, ge=0, description="Write a checkpoint every this many processed frames (0: never)."
+    )
+    keep: int = Field(2, ge=1, le=100, description="Checkpoints kept (newest first).")
+
+
 class EndoMDConfig(Section):
     """The resolved configuration of a run; saved beside every output as config.yaml."""
 
@@ -322,6 +331,7 @@ class EndoMDConfig(Section):
     memory: MemorySettings = Field(default_factory=MemorySettings)
     mapping: MappingSettings = Field(default_factory=MappingSettings)
     decomposition: DecompositionSettings = Field(default_factory=DecompositionSettings)
+    checkpoint: CheckpointSettings = Field(default_factory=CheckpointSettings)
     render: RenderSettings = Field(default_factory=RenderSettings)
     field: FieldSettings = Field(default_factory=FieldSettings)
     densify: DensifySettings = Field(default_factory=DensifySettings)

@@ -113,6 +113,38 @@ class StaticMapper:
     def decomposition(self) -> bool:
         return self.cfg.decomposition.enabled
 
+    # -- checkpoints ----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        last = self.last_transient
+        return {
+            "field": self.field.state_dict(),
+            "transients": [ts.state_dict() for ts in self.transients.values()],
+            # the previous frame's set: usually one of `transients` (the same object, which
+            # window steps keep optimising), else kept on its own
+            "last_transient": None if last is None else (
+                last.position if self.transients.get(last.position) is last
+                else last.state_dict()),
+            "last_gated": self.last_gated,
+            "mapped_frames": self.mapped_frames,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        d = self.cfg.decomposition
+        self.field = GaussianField.from_state_dict(state["field"], self.cfg.field)
+        self.transients = {}
+        for ts_state in state["transients"]:
+            ts = TransientSet.from_state_dict(ts_state, d)
+            self.transients[ts.position] = ts
+        last = state["last_transient"]
+        if last is None:
+            self.last_transient = None
+        elif isinstance(last, int):
+            self.last_transient = self.transients[last]
+        else:
+            self.last_transient = TransientSet.from_state_dict(last, d)
+        self.last_gated = bool(state["last_gated"])
+        self.mapped_frames = int(state["mapped_frames"])
+
     def render(self, world_to_camera: torch.Tensor):
         with torch.no_grad():
             return render(self.field, self.camera, world_to_camera, self.cfg.render)

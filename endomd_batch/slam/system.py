@@ -389,6 +389,88 @@ class SlamSystem:
             return pose, FramePath.REANCHORED
         return self._prior_pose(), FramePath.LOST
 
+    # -- checkpoints ------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything the loop needs to continue bit for bit, as tensors and plain values (no
+        pickle on load: torch.load(weights_only=True)). Frame images are not stored: they are
+        re-read from the frame store by position (see load_state_dict)."""
+        t = _tensor
+        kf = lambda k: {"position": k.position, "pose": t(k.pose), "descriptor": t(k.descriptor)}  # noqa: E731
+        return {
+            "n_processed": len(self.logs),
+            "mode": self.mode.value,
+            "ref": None if self.ref is None else kf(self.ref),
+            "bank": {"keyframes": [kf(k) for k in self.bank], "evicted": self.bank.evicted},
+            "poses": [t(p) for p in self.poses],
+            "reliable": [bool(r) for r in self.reliable],
+            "logs": [_log_state(lg) for lg in self.logs],
+            "recent_reliable": [t(p) for p in self.recent_reliable],
+            "velocity": t(self.velocity),
+            "lost_since": self.lost_since,
+            "chain": [(int(i), t(p)) for i, p in self.chain],
+            "prev": None if self.prev is None else int(self.prev[0].position),
+            "window": [(v.position, v.world_to_camera.detach().cpu().clone()) for v in self.window],
+            "keyframe_positions": [int(p) for p in self.keyframe_positions],
+            "transient_alpha_prev": None if self.transient_alpha_prev is None
+            else t(self.transient_alpha_prev),
+            "last_rho": float(self._last_rho),
+            "last_n_valid": int(self._last_n_valid),
+            "mapper": self.mapper.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict, frame_at: Callable[[int], Frame]) -> None:
+        """Restore a state_dict; `frame_at(position)` returns that frame of the same store."""
+        n = lambda x: x.numpy().copy()  # noqa: E731
+        cache: dict[int, Frame] = {}
+
+        def frame(pos: int) -> Frame:
+            if pos not in cache:
+                cache[pos] = frame_at(pos)
+            return cache[pos]
+
+        def keyframe(d: dict) -> Keyframe:
+            f = frame(int(d["position"]))
+            return Keyframe(f.position, n(d["pose"]), f.rgb, f.depth, f.valid, n(d["descriptor"]))
+
+        self.mode = Mode(state["mode"])
+        self.bank = KeyframeBank(self.cfg.memory.bank_size, self.cfg.memory.protect_recent)
+        by_pos: dict[int, Keyframe] = {}
+        for d in state["bank"]["keyframes"]:
+            k = keyframe(d)
+            self.bank._kfs.append(k)
+            by_pos[k.position] = k
+        self.bank.evicted = int(state["bank"]["evicted"])
+        ref = state["ref"]
+        self.ref = None if ref is None else by_pos.get(int(ref["position"])) or keyframe(ref)
+        self.poses = [n(p) for p in state["poses"]]
+        self.reliable = list(state["reliable"])
+        self.logs = [_log_from_state(d) for d in state["logs"]]
+        self.recent_reliable.clear()
+        self.recent_reliable.extend(n(p) for p in state["recent_reliable"])
+        self.velocity = n(state["velocity"])
+        self.lost_since = state["lost_since"]
+        self.chain = [(int(i), n(p)) for i, p in state["chain"]]
+        if state["prev"] is None:
+            self.prev = None
+        else:
+            f = frame(int(state["prev"]))
+            self.prev = (MatchImage(f.position, f.rgb), DepthView(f.depth, f.valid))
+        self.window.clear()
+        for pos, w2c in state["window"]:
+            f = frame(int(pos))
+            view = MapView.from_numpy(f.rgb, f.depth, f.valid, np.eye(4), self.device, f.position)
+            view.world_to_camera = w2c.to(self.device)
+            self.window.append(view)
+        self.keyframe_positions = list(state["keyframe_positions"])
+        a = state["transient_alpha_prev"]
+        self.transient_alpha_prev = None if a is None else n(a)
+        self._last_rho, self._last_n_valid = float(state["last_rho"]), int(state["last_n_valid"])
+        self.mapper.load_state_dict(state["mapper"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+
     def result(self) -> SlamResult:
         return SlamResult(
             poses=np.stack(self.poses) if self.poses else np.zeros((0, 4, 4)),
@@ -397,6 +479,24 @@ class SlamSystem:
             mapper=self.mapper,
             keyframes=list(self.keyframe_positions),
         )
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.array(a, copy=True))
+
+
+_LOG_FIELDS = ("frame", "position", "gate", "rho", "n_valid", "relocalized", "keyframe",
+               "track_ms", "map_ms", "n_static", "path", "mapped", "transient_fraction")
+
+
+def _log_state(lg: FrameLog) -> dict:
+    d = {k: getattr(lg, k) for k in _LOG_FIELDS}
+    d["path"] = lg.path.value
+    return d
+
+
+def _log_from_state(d: dict) -> FrameLog:
+    return FrameLog(**{**d, "path": FramePath(d["path"])})
 
 
 def run_sequence(frames, cfg: EndoMDConfig, K: np.ndarray, width: int, height: int,

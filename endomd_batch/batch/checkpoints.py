@@ -1,0 +1,100 @@
+"""SLAM checkpoints on disk: `<out_dir>/checkpoints/NNNNNN.pt`, NNNNNN = frames processed.
+
+Each file is a torch.save of tensors and plain values only (the SLAM's state_dict plus a header),
+written atomically and read back with `torch.load(weights_only=True)`, so a checkpoint cannot run
+code. The header ties a checkpoint to its inputs: the frame store's content hash and the hash of
+the configuration that decides the result (every section but `checkpoint`, `evaluation`,
+`export` and `device`, which do not change what the SLAM computes — a run may resume on another
+GPU of the cohort's pool). A checkpoint that does not load — truncated, another schema,
+other inputs — is reported and the next older one is tried.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from endomd_batch.atomic import write_bytes_atomic
+from endomd_batch.config import EndoMDConfig
+
+CHECKPOINT_DIR = "checkpoints"
+SCHEMA = 1
+# sections that do not change what a run computes
+_NEUTRAL_SECTIONS = ("checkpoint", "evaluation", "export", "device")
+
+
+def result_config_hash(cfg: EndoMDConfig) -> str:
+    d = cfg.model_dump(mode="json")
+    for k in _NEUTRAL_SECTIONS:
+        d.pop(k, None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Loaded:
+    n_processed: int
+    state: dict
+    path: Path
+
+
+class CheckpointStore:
+    def __init__(self, out_dir: Path, store_hash: str, config_hash: str, keep: int = 2):
+        self.dir = Path(out_dir) / CHECKPOINT_DIR
+        self.header = {"schema": SCHEMA, "store_hash": store_hash, "config_hash": config_hash}
+        self.keep = keep
+
+    def paths(self) -> list[Path]:
+        """Checkpoint files, newest (most frames processed) first."""
+        if not self.dir.is_dir():
+            return []
+        out = []
+        for p in self.dir.glob("*.pt"):
+            try:
+                out.append((int(p.stem), p))
+            except ValueError:
+                continue
+        return [p for _, p in sorted(out, reverse=True)]
+
+    def save(self, n_processed: int, state: dict) -> Path:
+        buf = io.BytesIO()
+        torch.save({"header": {**self.header, "n_processed": n_processed}, "state": state}, buf)
+        path = self.dir / f"{n_processed:06d}.pt"
+        write_bytes_atomic(path, buf.getvalue())
+        for old in self.paths()[self.keep:]:
+            old.unlink(missing_ok=True)
+        return path
+
+    def load_latest(self, report: Callable[[str], None]) -> Loaded | None:
+        """The newest checkpoint that loads and matches these inputs; reports each one skipped."""
+        for path in self.paths():
+            try:
+                blob = torch.load(path, map_location="cpu", weights_only=True)
+                header = blob["header"]
+                state = blob["state"]
+            except Exception as exc:  # truncated or not a checkpoint at all
+                report(f"{path}: checkpoint does not load ({type(exc).__name__}: "
+                       f"{str(exc).splitlines()[0] if str(exc) else 'no detail'}); trying an older one")
+                continue
+            if header.get("schema") != SCHEMA:
+                report(f"{path}: checkpoint schema {header.get('schema')} is not {SCHEMA}; "
+                       "trying an older one")
+                continue
+            if header.get("store_hash") != self.header["store_hash"]:
+                report(f"{path}: checkpoint is of another frame store; not resuming from it")
+                continue
+            if header.get("config_hash") != self.header["config_hash"]:
+                report(f"{path}: checkpoint was made with another configuration; not resuming "
+                       "from it")
+                continue
+            return Loaded(int(header["n_processed"]), state, path)
+        return None
+
+    def clear(self) -> None:
+        for p in self.paths():
+            p.unlink(missing_ok=True)

@@ -1,0 +1,119 @@
+"""Checkpoints and exact resume of the SLAM stage (slow: a few SLAM runs on tiny images)."""
+
+from __future__ import annotations
+
+import filecmp
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from endomd_batch.batch.checkpoints import CHECKPOINT_DIR
+from endomd_batch.batch.slam_stage import run_slam_stage
+from endomd_batch.config import IngestSettings, load_config
+from endomd_batch.data.ingest import ingest_sequence
+from endomd_batch.data.synth import SynthSpec, generate_sequence
+from endomd_batch.export.exr import read_alpha_exr
+from endomd_batch.export.tum import read_tum
+from endomd_batch.export.transient import RENDERS_NAME, read_transient_renders
+from endomd_batch.splat.ply import read_ply
+
+pytestmark = pytest.mark.slow
+OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=torch",
+             "densify.pixel_stride_px=2", "decomposition.transient_per_frame=60",
+             "checkpoint.every_frames=4"]
+
+
+class Interrupt(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("ckpt")
+    generate_sequence(root, SynthSpec(name="s", frames=22, width=337, height=270, seed=5,
+                                      flush_count=1, flush_frames=5, drop_count=2,
+                                      debris_count=1))
+    ingest_sequence(root / "s", root / "frames.h5", IngestSettings(width_px=84, height_px=67))
+    return root / "frames.h5"
+
+
+@pytest.fixture(scope="module")
+def reference(store, tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("ref")
+    res = run_slam_stage(store, out, load_config(None, OVERRIDES))
+    assert res.resumed_from is None
+    return out
+
+
+def _interrupted_run(store: Path, out: Path, stop_after: int):
+    def progress(done, total, log):
+        if done == stop_after:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        run_slam_stage(store, out, load_config(None, OVERRIDES), progress=progress)
+
+
+def _assert_same_outputs(a: Path, b: Path) -> None:
+    _, pa = read_tum(a / "trajectory.txt")
+    _, pb = read_tum(b / "trajectory.txt")
+    assert pa.shape == pb.shape
+    assert np.abs(pa[:, :3, 3] - pb[:, :3, 3]).max() <= 1e-6  # mm
+    ga, gb = read_ply(a / "static_gaussians.ply"), read_ply(b / "static_gaussians.ply")
+    assert torch.equal(ga.means, gb.means) and torch.equal(ga.colors, gb.colors)
+    ia, aa, ca = read_transient_renders(a / RENDERS_NAME)
+    ib, ab, cb = read_transient_renders(b / RENDERS_NAME)
+    assert np.array_equal(ia, ib) and np.array_equal(aa, ab) and np.array_equal(ca, cb)
+    exrs = sorted(p.name for p in (a / "transient").iterdir())
+    assert exrs == sorted(p.name for p in (b / "transient").iterdir()) and len(exrs) == len(ia)
+    for name in exrs:
+        assert np.array_equal(read_alpha_exr(a / "transient" / name),
+                              read_alpha_exr(b / "transient" / name))
+    assert filecmp.cmp(a / "trajectory.txt", b / "trajectory.txt", shallow=False)
+
+
+def test_resume_after_an_interruption_equals_the_uninterrupted_run(store, reference, tmp_path,
+                                                                   one_torch_thread):
+    out = tmp_path / "out"
+    _interrupted_run(store, out, stop_after=10)  # checkpoints at 4 and 8
+    kept = sorted(p.name for p in (out / CHECKPOINT_DIR).iterdir())
+    assert kept == ["000004.pt", "000008.pt"]
+    assert not (out / RENDERS_NAME).exists() and not (out / "trajectory.txt").exists()
+    res = run_slam_stage(store, out, load_config(None, OVERRIDES))
+    assert res.resumed_from == 8 and res.notes == ()
+    _assert_same_outputs(reference, out)
+
+
+def test_a_corrupt_checkpoint_is_reported_and_the_previous_one_used(store, reference, tmp_path,
+                                                                    one_torch_thread):
+    out = tmp_path / "out"
+    _interrupted_run(store, out, stop_after=14)  # checkpoints at 8 and 12 kept
+    newest = out / CHECKPOINT_DIR / "000012.pt"
+    newest.write_bytes(newest.read_bytes()[:1000])  # truncated, as by a full disk
+    seen: list[str] = []
+    res = run_slam_stage(store, out, load_config(None, OVERRIDES), report=seen.append)
+    assert res.resumed_from == 8
+    assert len(seen) == 1 and "000012.pt" in seen[0] and "does not load" in seen[0]
+    _assert_same_outputs(reference, out)
+
+
+def test_a_checkpoint_of_another_configuration_is_not_resumed(store, tmp_path, one_torch_thread):
+    out = tmp_path / "out"
+    _interrupted_run(store, out, stop_after=6)
+    other = load_config(None, OVERRIDES + ["mapping.iterations=2"])
+    seen: list[str] = []
+    res = run_slam_stage(store, out, other, report=seen.append)
+    assert res.resumed_from is None
+    assert seen and all("another configuration" in s for s in seen)
+
+
+def test_no_pickle_in_checkpoints(store, tmp_path, one_torch_thread):
+    """Checkpoints load with weights_only=True: tensors and plain values only."""
+    out = tmp_path / "out"
+    _interrupted_run(store, out, stop_after=5)
+    blob = torch.load(out / CHECKPOINT_DIR / "000004.pt", weights_only=True)
+    assert blob["header"]["n_processed"] == 4
+    assert len(blob["state"]["poses"]) == 4
