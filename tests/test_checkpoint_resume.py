@@ -15,8 +15,8 @@ from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.export.exr import read_alpha_exr
-from endomd_batch.export.tum import read_tum
 from endomd_batch.export.transient import RENDERS_NAME, read_transient_renders
+from endomd_batch.export.tum import read_tum
 from endomd_batch.splat.ply import read_ply
 
 pytestmark = pytest.mark.slow
