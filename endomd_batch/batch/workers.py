@@ -36,7 +36,10 @@ class WorkerPlan:
 
 @dataclass(frozen=True)
 class Event:
-    """What the executors tell the display: kind = start | progress | end | fatal."""
+    """What the executors tell the display: kind = ready | start | progress | end | died | fatal.
+
+    `ledger_s`: the worker's time in ledger calls for this job (claim + record), for the
+    orchestration-overhead benchmark; on `ready`, `seconds` is the worker's start-up time."""
 
     kind: str
     seq_id: str | None = None
@@ -48,6 +51,7 @@ class Event:
     seconds: float = 0.0
     note: str | None = None
     worker: str | None = None
+    ledger_s: float = 0.0
 
 
 def usable_cores() -> int:
@@ -121,7 +125,8 @@ def _watch(ledger_path: Path, wid, stale_after_s: float, heartbeat_s: float,
 
 
 def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
-                stale_after_s: float, heartbeat_s: float, parent_pid: int) -> None:
+                stale_after_s: float, heartbeat_s: float, parent_pid: int,
+                spawned_at: float) -> None:
     """The body of one worker process."""
     set_thread_count(plan.threads)
     from endomd_batch.batch.ledger import Ledger, WorkerId
@@ -134,9 +139,12 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                                           stop), daemon=True).start()
     try:
         ledger = Ledger(path, stale_after_s)
+        events.put(Event("ready", seconds=time.time() - spawned_at, worker=wid.name))
         last = None
         while True:
+            t_claim = time.perf_counter()
             claim = ledger.claim(wid, seq_ids, prefer=last)
+            t_claim = time.perf_counter() - t_claim
             if claim is None:
                 if not ledger.has_open_jobs(seq_ids):
                     break
@@ -150,6 +158,7 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
 
             spec = JobSpec.from_dict(claim.spec)
             res = execute(spec, plan.device, (claim.input_hash, claim.config_hash), progress)
+            t_record = time.perf_counter()
             if res.state == "failed":
                 state = ledger.fail(claim, wid, res.note or "failed", res.seconds)
             else:
@@ -158,7 +167,8 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                               res.config_hash, res.n_frames, res.note)
             events.put(Event("end", claim.seq_id, claim.stage, state=state, outcome=res.outcome,
                              seconds=res.seconds, note=res.note, worker=wid.name,
-                             done=res.n_frames or 0))
+                             done=res.n_frames or 0,
+                             ledger_s=t_claim + time.perf_counter() - t_record))
     except EndoMDError as exc:  # the ledger itself failed (disk full, unwritable): stop all
         events.put(Event("fatal", note=str(exc), worker=wid.name))
         raise SystemExit(4) from None
@@ -197,7 +207,7 @@ class LocalExecutor:
         def start(plan: WorkerPlan):
             p = ctx.Process(target=worker_main, name=f"endomd-{plan.name}",
                             args=(str(ledger.path), seq_ids, plan, events, self.stale_after_s,
-                                  self.heartbeat_s, parent), daemon=False)
+                                  self.heartbeat_s, parent, time.time()), daemon=False)
             p.start()
             return p
 

@@ -1,0 +1,125 @@
+"""Benchmark the local worker queue: a cohort with 1 and 2 CPU workers, fresh output roots.
+
+    .venv/bin/python scripts/benchmark_queue.py            # the demo cohort (manifests/demo.yaml)
+    .venv/bin/python scripts/benchmark_queue.py --small    # 4 short sequences (a few minutes)
+
+Prints, per worker count: wall time, SLAM frames/s, the throughput ratio against 1 worker, and
+the orchestration overhead as a fraction of SLAM time: ledger calls (claims and records, timed
+inside the workers), exports (the TSDF mesh stage) and worker start-up (spawn + imports, once per
+worker). SLAM checkpoints are written inside the SLAM stage and are counted in its time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (see README: threads)
+
+import yaml  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from endomd_batch.batch.cohort import RunOptions, run_cohort, synthesize_missing  # noqa: E402
+from endomd_batch.batch.ledger import LEDGER_NAME, Ledger  # noqa: E402
+from endomd_batch.batch.manifest import load_manifest  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def small_manifest(tmp: Path, n: int, frames: int) -> Path:
+    """A stand-in for the demo: n short synthetic sequences, same resolution and config."""
+    m = {
+        "cohort": "bench_small",
+        "dataset_root": str(tmp / "data"),
+        "output_root": str(tmp / "unused"),
+        "config": str(REPO / "configs" / "cpu.yaml"),
+        "synthesize": [{"id": f"s{i}", "options": {"frames": frames, "width": 337, "height": 270,
+                                                   "seed": i, "flush_count": 1,
+                                                   "flush_frames": 4}} for i in range(n)],
+        "sequences": [{"id": f"s{i}"} for i in range(n)],
+    }
+    path = tmp / "small.yaml"
+    path.write_text(yaml.safe_dump(m))
+    return path
+
+
+def run_once(manifest: Path, out_root: Path, workers: int) -> dict:
+    m = load_manifest(manifest)
+    m = m.model_copy(update={"output_root": out_root.resolve()})
+    ledger_s, startup = [0.0], []
+
+    def on_event(ev):
+        ledger_s[0] += ev.ledger_s
+        if ev.kind == "ready":
+            startup.append(ev.seconds)
+
+    t0 = time.perf_counter()
+    outcomes = run_cohort(m, log=lambda s: None, on_event=on_event,
+                          options=RunOptions(workers=workers, devices="cpu"))
+    wall = time.perf_counter() - t0
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        sys.exit(f"benchmark run failed: {failed[0].id}: {failed[0].message}")
+    with Ledger(out_root / LEDGER_NAME) as led:
+        rows = led.jobs()
+    by_stage: dict[str, float] = {}
+    frames = 0
+    for r in rows:
+        by_stage[r.stage] = by_stage.get(r.stage, 0.0) + (r.seconds or 0.0)
+        if r.stage == "slam":
+            frames += r.n_frames or 0
+    return {"workers": workers, "wall": wall, "frames": frames, "stages": by_stage,
+            "ledger": ledger_s[0], "startup": sum(startup)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--small", action="store_true", help="4 short sequences instead of the demo")
+    ap.add_argument("--sequences", type=int, default=4, help="--small: how many sequences")
+    ap.add_argument("--frames", type=int, default=24, help="--small: frames per sequence")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    args = ap.parse_args()
+    console = Console()
+    with tempfile.TemporaryDirectory(prefix="bench_queue_") as tmp_s:
+        tmp = Path(tmp_s)
+        manifest = (small_manifest(tmp, args.sequences, args.frames) if args.small
+                    else REPO / "manifests" / "demo.yaml")
+        synthesize_missing(load_manifest(manifest), log=console.print)  # not timed
+        results = []
+        for n in args.workers:
+            console.print(f"running with {n} worker(s)…")
+            results.append(run_once(manifest, tmp / f"out_w{n}", n))
+    base = results[0]["frames"] / results[0]["wall"]
+    t = Table(title=f"queue benchmark ({'small stand-in' if args.small else 'demo cohort'}, "
+                    f"{os.cpu_count()} CPUs)")
+    for col in ("workers", "wall s", "SLAM frames", "frames/s", "throughput ×", "SLAM s",
+                "export s", "ledger s", "start-up s", "overhead % of SLAM",
+                "incl. start-up %"):
+        t.add_column(col, justify="right")
+    for r in results:
+        slam = r["stages"].get("slam", 0.0)
+        export = r["stages"].get("export", 0.0)
+        over = r["ledger"] + export
+        fps = r["frames"] / r["wall"]
+        t.add_row(str(r["workers"]), f"{r['wall']:.1f}", str(r["frames"]), f"{fps:.2f}",
+                  f"{fps / base:.2f}", f"{slam:.1f}", f"{export:.1f}", f"{r['ledger']:.2f}",
+                  f"{r['startup']:.1f}", f"{100 * over / slam:.1f}",
+                  f"{100 * (over + r['startup']) / slam:.1f}")
+    console.print(t)
+    stages = sorted({s for r in results for s in r["stages"]})
+    st = Table(title="seconds per stage (summed over sequences)")
+    st.add_column("workers", justify="right")
+    for s in stages:
+        st.add_column(s, justify="right")
+    for r in results:
+        st.add_row(str(r["workers"]), *(f"{r['stages'].get(s, 0.0):.1f}" for s in stages))
+    console.print(st)
+
+
+if __name__ == "__main__":
+    main()
