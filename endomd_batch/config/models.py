@@ -293,6 +293,11 @@ class DecompositionSettings(Section):
         description="Share of recycled slots that duplicate the most active transients (split "
         "beside them); the rest are re-sampled at the pixels the composite explains worst.",
     )
+    carry: bool = Field(
+        True,
+        description="Warm-start a frame's transient set from the previous frame's, in camera "
+        "coordinates (lens artefacts move with the camera); off: every set starts from Eq. 8.",
+    )
     transient_only_iterations: int | None = Field(
         None, ge=0,
         description="Transient-only fitting steps on a gate-closed frame (static frozen); "

@@ -173,7 +173,7 @@ class StaticMapper:
         if not self.decomposition or not bool(view.valid.any()):
             return None
         d = self.cfg.decomposition
-        carry = self.last_transient is not None and self.last_gated == gated
+        carry = d.carry and self.last_transient is not None and self.last_gated == gated
         self.last_gated = gated
         if carry:
             ts = carry_transient_set(self.last_transient, view.position, view.world_to_camera, d)
