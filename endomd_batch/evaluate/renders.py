@@ -11,6 +11,7 @@ import torch
 
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.errors import InputError
+from endomd_batch.export.exr import mask_name, read_alpha_exr
 from endomd_batch.splat.camera import Camera
 from endomd_batch.splat.ply import read_ply
 from endomd_batch.splat.render import render
@@ -58,22 +59,6 @@ class StaticRenderer:
                             r.depth.float().cpu().numpy(), r.alpha.float().cpu().numpy())
 
 
-def read_exr_alpha(path: Path) -> np.ndarray:
-    """A single-channel float EXR → (H, W) float32."""
-    import OpenEXR
-
-    try:
-        with OpenEXR.File(str(path)) as f:
-            channels = f.channels()
-            if len(channels) != 1:
-                raise InputError(f"expected one channel, found {sorted(channels)}", path)
-            return np.asarray(next(iter(channels.values())).pixels, np.float32)
-    except InputError:
-        raise
-    except Exception as exc:  # OpenEXR raises RuntimeError / OSError on bad files
-        raise InputError(f"not a readable EXR ({exc})", path) from None
-
-
 class TransientOutputs:
     """The transient field a run exported: per-frame alpha (EXR) and/or colour (HDF5)."""
 
@@ -106,9 +91,9 @@ class TransientOutputs:
 
     def alpha(self, index: int) -> np.ndarray | None:
         """The exported transient alpha of a frame (EXR first, else the HDF5 copy) or None."""
-        p = self.exr_dir / f"{index:04d}.exr"
+        p = self.exr_dir / mask_name(index)
         if p.is_file():
-            return read_exr_alpha(p)
+            return read_alpha_exr(p)
         if index in self._row:
             return self._h5["alpha"][self._row[index]].astype(np.float32) / 255.0
         return None
