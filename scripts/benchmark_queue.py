@@ -7,12 +7,15 @@ Prints, per worker count: wall time, SLAM frames/s, the throughput ratio against
 the orchestration overhead as a fraction of SLAM time: ledger calls (claims and records, timed
 inside the workers), exports (the TSDF mesh stage) and worker start-up (spawn + imports, once per
 worker). SLAM checkpoints are written inside the SLAM stage and are counted in its time.
+"cores used" = the workers' CPU time / wall time: on a shared machine it shows how much of the
+cores the run actually got ("load before" = the 1-minute load average when the run started).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -58,10 +61,14 @@ def run_once(manifest: Path, out_root: Path, workers: int) -> dict:
         if ev.kind == "ready":
             startup.append(ev.seconds)
 
+    load = os.getloadavg()[0]  # other work on the machine shares the cores
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     outcomes = run_cohort(m, log=lambda s: None, on_event=on_event,
                           options=RunOptions(workers=workers, devices="cpu"))
     wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the joined worker processes
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     failed = [o for o in outcomes if not o.ok]
     if failed:
         sys.exit(f"benchmark run failed: {failed[0].id}: {failed[0].message}")
@@ -74,7 +81,7 @@ def run_once(manifest: Path, out_root: Path, workers: int) -> dict:
         if r.stage == "slam":
             frames += r.n_frames or 0
     return {"workers": workers, "wall": wall, "frames": frames, "stages": by_stage,
-            "ledger": ledger_s[0], "startup": sum(startup)}
+            "ledger": ledger_s[0], "startup": sum(startup), "cpu": cpu, "load": load}
 
 
 def main() -> None:
@@ -84,7 +91,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=24, help="--small: frames per sequence")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     args = ap.parse_args()
-    console = Console()
+    console = Console(width=160)
     with tempfile.TemporaryDirectory(prefix="bench_queue_") as tmp_s:
         tmp = Path(tmp_s)
         manifest = (small_manifest(tmp, args.sequences, args.frames) if args.small
@@ -97,16 +104,17 @@ def main() -> None:
     base = results[0]["frames"] / results[0]["wall"]
     t = Table(title=f"queue benchmark ({'small stand-in' if args.small else 'demo cohort'}, "
                     f"{os.cpu_count()} CPUs)")
-    for col in ("workers", "wall s", "SLAM frames", "frames/s", "throughput ×", "SLAM s",
-                "export s", "ledger s", "start-up s", "overhead % of SLAM",
-                "incl. start-up %"):
+    for col in ("workers", "load before", "wall s", "cores used", "SLAM frames", "frames/s",
+                "throughput ×", "SLAM s", "export s", "ledger s", "start-up s",
+                "overhead % of SLAM", "incl. start-up %"):
         t.add_column(col, justify="right")
     for r in results:
         slam = r["stages"].get("slam", 0.0)
         export = r["stages"].get("export", 0.0)
         over = r["ledger"] + export
         fps = r["frames"] / r["wall"]
-        t.add_row(str(r["workers"]), f"{r['wall']:.1f}", str(r["frames"]), f"{fps:.2f}",
+        t.add_row(str(r["workers"]), f"{r['load']:.1f}", f"{r['wall']:.1f}",
+                  f"{r['cpu'] / r['wall']:.2f}", str(r["frames"]), f"{fps:.2f}",
                   f"{fps / base:.2f}", f"{slam:.1f}", f"{export:.1f}", f"{r['ledger']:.2f}",
                   f"{r['startup']:.1f}", f"{100 * over / slam:.1f}",
                   f"{100 * (over + r['startup']) / slam:.1f}")

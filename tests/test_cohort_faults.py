@@ -116,6 +116,10 @@ def _running_jobs(root: Path) -> list[tuple[str, str, int]]:
         return []
 
 
+def _held_by(root: Path, pids: list[int]) -> list[tuple[str, str, int]]:
+    return [j for j in _running_jobs(root) if j[2] in pids]
+
+
 def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
     tmp, data, ref_res, ref_seconds = cohort
     manifest = write_cohort(tmp, data, GOOD, out="faulty")
@@ -129,16 +133,21 @@ def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
         log = open(tmp / f"faulty_run{runs}.log", "w")
         p = subprocess.Popen(_process_cmd(manifest), stdout=log, stderr=log, env=ENV,
                              start_new_session=True)
-        # kill points spread over the run: random delays, then the worker holding a job
+        # kill points spread over the run: once a worker holds a job, a random moment later
+        # the worker holding one (its stage is whatever runs then), or the whole command
         while len(kills) < 6 and p.poll() is None:
-            time.sleep(rng.uniform(0.5, ref_seconds / 4))
+            deadline = time.monotonic() + 30
+            while (p.poll() is None and time.monotonic() < deadline
+                   and not _held_by(root, _children(p.pid))):
+                time.sleep(0.05)
+            time.sleep(rng.uniform(0.0, 1.5))
             if p.poll() is not None:
                 break
-            running = [j for j in _running_jobs(root) if j[2] in _children(p.pid)]
-            if len(kills) == 2 or rng.random() < 0.15:
-                os.killpg(p.pid, signal.SIGKILL)  # the whole command, workers and all
+            if len(kills) == 2:
+                os.killpg(p.pid, signal.SIGKILL)  # the command itself, workers and all
                 kills.append("command")
                 break
+            running = _held_by(root, _children(p.pid))
             if running:
                 seq, stage, pid = rng.choice(running)
                 os.kill(pid, signal.SIGKILL)
@@ -152,7 +161,7 @@ def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
             break
     print(f"{runs} runs, kills: {kills}")
     assert len(kills) >= 5
-    assert any("/slam" in k for k in kills) or any("/ingest" in k for k in kills), kills
+    assert sum("/" in k for k in kills) >= 4, kills  # most kills hit a worker holding a job
     time.sleep(0.5)  # workers of a killed command notice within a heartbeat and exit
     rows = _ledger_rows(root)
     assert {r["state"] for r in rows} == {"done"} and len(rows) == 15

@@ -50,20 +50,28 @@ def test_concurrent_processes_never_claim_the_same_job(tmp_path):
     seqs = [f"s{i:02d}" for i in range(30)]
     with Ledger(path) as led:
         led.enqueue("r", _jobs(seqs, ("ingest",)), max_attempts=1)
+    go = tmp_path / "go"
     script = (
-        "import json, sys\n"
+        "import json, sys, time\n"
+        "from pathlib import Path\n"
         "from endomd_batch.batch.ledger import Ledger, WorkerId\n"
         f"led = Ledger({str(path)!r}); w = WorkerId.this_process(sys.argv[1], 'cpu')\n"
         f"seqs = {seqs!r}; got = []\n"
+        "print('ready', flush=True)\n"
+        f"while not Path({str(go)!r}).exists(): time.sleep(0.005)\n"
         "while (c := led.claim(w, seqs)) is not None:\n"
+        "    time.sleep(0.01)  # the job's work: the others claim meanwhile\n"
         "    got.append(c.seq_id); led.finish(c, w, 'done', 'ran', 0.0, 'i', 'c')\n"
         "print(json.dumps(got))\n")
     procs = [subprocess.Popen([sys.executable, "-c", script, f"w{k}"], stdout=subprocess.PIPE,
                               text=True) for k in range(4)]
+    for p in procs:  # all started and connected: then let them race
+        assert p.stdout.readline().strip() == "ready"
+    go.touch()
     claimed = [json.loads(p.communicate(timeout=60)[0]) for p in procs]
     flat = [s for got in claimed for s in got]
     assert sorted(flat) == seqs  # every job exactly once
-    assert sum(1 for got in claimed if got) >= 2  # they really raced
+    assert sum(1 for got in claimed if got) >= 3  # they really raced
 
 
 def test_a_job_held_by_a_dead_worker_goes_back_to_pending(tmp_path):

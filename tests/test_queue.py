@@ -73,3 +73,31 @@ def test_stages_rerun_only_when_their_inputs_or_settings_change(tmp_path):
     assert r.exit_code == 0, r.output
     assert (out / "mesh.ply").read_bytes() != before
     assert all((out / n).read_bytes() == b for n, b in slam_outputs.items())
+
+
+def test_a_damaged_matcher_cache_is_dropped_and_a_sound_one_kept(tmp_path):
+    import h5py
+    import numpy as np
+
+    from endomd_batch.batch.stages import drop_damaged_cache
+
+    path = tmp_path / "frames.matches.dis-x.h5"
+    with h5py.File(path, "w") as f:
+        for i in range(20):
+            f.create_dataset(f"pairs/{i}-{i + 1}/conf", data=np.linspace(0, 1, 5000))
+    assert drop_damaged_cache(path) is False and path.is_file()
+    data = bytearray(path.read_bytes())
+    path.write_bytes(bytes(data[: len(data) * 3 // 4]))  # killed mid-write: truncated
+    assert drop_damaged_cache(path) is True and not path.exists()
+
+
+def test_partial_files_of_a_killed_attempt_are_swept(tmp_path):
+    from endomd_batch.batch.stages import sweep_partial_files
+
+    (tmp_path / "checkpoints").mkdir()
+    keep = [tmp_path / "mesh.ply", tmp_path / "checkpoints" / "000010.h5"]
+    junk = [tmp_path / ".mesh.ply.abc123.part.ply", tmp_path / "checkpoints" / ".x.h5.q.part.h5"]
+    for p in keep + junk:
+        p.write_bytes(b"x")
+    assert sorted(sweep_partial_files(tmp_path)) == sorted(junk)
+    assert all(p.is_file() for p in keep) and not any(p.exists() for p in junk)

@@ -25,7 +25,7 @@ from pathlib import Path
 from endomd_batch.errors import EndoMDError
 
 LEDGER_NAME = "ledger.sqlite"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 PENDING, RUNNING, DONE, FAILED, SKIPPED = "pending", "running", "done", "failed", "skipped"
 FINISHED = (DONE, SKIPPED)  # states that let the next stage of the sequence start
@@ -44,6 +44,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     worker TEXT, device TEXT, host TEXT, pid INTEGER,
     claimed_at REAL, heartbeat_at REAL, finished_at REAL, seconds REAL,
     error TEXT,
+    note TEXT,                           -- what a finished job did (pairs computed, triangles)
     input_hash TEXT, config_hash TEXT,   -- of the last success: a rerun with equal ones skips
     n_frames INTEGER,
     spec TEXT NOT NULL,                  -- JSON JobSpec: what a worker needs to run it
@@ -74,6 +75,7 @@ class JobRow:
     finished_at: float | None
     seconds: float | None
     error: str | None
+    note: str | None
     input_hash: str | None
     config_hash: str | None
     n_frames: int | None
@@ -312,7 +314,7 @@ class Ledger:
         with self._write() as db:
             db.execute(
                 "UPDATE jobs SET state=?, outcome=?, finished_at=?, seconds=?, input_hash=?,"
-                " config_hash=?, n_frames=COALESCE(?, n_frames), error=?"
+                " config_hash=?, n_frames=COALESCE(?, n_frames), note=?, error=NULL"
                 " WHERE seq_id=? AND stage=? AND worker=?",
                 (state, outcome, time.time(), seconds, input_hash, config_hash, n_frames, note,
                  claim.seq_id, claim.stage, worker.name))

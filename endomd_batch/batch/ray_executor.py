@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict
 
-from endomd_batch.batch.workers import Event, WorkerPlan
+from endomd_batch.batch.workers import Event, WorkerPlan, record_result
 from endomd_batch.errors import EndoMDError
 
 POLL_S = 0.25
@@ -126,12 +126,4 @@ class RayExecutor:
             msg = str(exc).strip().splitlines()
             res = JobResult(claim.seq_id, claim.stage, "failed", "error", 0.0,
                             note=f"Ray task failed: {type(exc).__name__}: {msg[0] if msg else ''}")
-        if res.state == "failed":
-            state = ledger.fail(claim, wid, res.note or "failed", res.seconds)
-        else:
-            state = res.state
-            ledger.finish(claim, wid, res.state, res.outcome, res.seconds, res.input_hash,
-                          res.config_hash, res.n_frames, res.note)
-        on_event(Event("end", claim.seq_id, claim.stage, state=state, outcome=res.outcome,
-                       seconds=res.seconds, note=res.note, worker=wid.name,
-                       done=res.n_frames or 0))
+        on_event(record_result(ledger, claim, wid, res))

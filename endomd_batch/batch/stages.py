@@ -131,6 +131,32 @@ def _store_hash(store_path: Path) -> str:
         return store_hash(store)
 
 
+def drop_damaged_cache(path: Path) -> bool:
+    """Read every dataset of a matcher cache; delete the file if any read fails. A worker killed
+    while the SLAM or the match stage wrote into it can leave a file that opens but is damaged;
+    the cache holds only derivable data, so dropping it costs only recomputation (the matcher is
+    deterministic: same results). Returns whether it was dropped."""
+    import h5py
+
+    if not path.exists():
+        return False
+    try:
+        with h5py.File(path, "r") as f:
+            f.visititems(lambda _n, obj: obj[()] if isinstance(obj, h5py.Dataset) else None)
+        return False
+    except Exception:  # h5py raises OSError, KeyError, RuntimeError… on damaged files
+        path.unlink(missing_ok=True)
+        return True
+
+
+def _cache_path(cfg, store_path: Path) -> Path:
+    from endomd_batch.matching.base import matcher_key
+    from endomd_batch.matching.cache import cache_path_for
+    from endomd_batch.matching.registry import build_matcher
+
+    return cache_path_for(store_path, matcher_key(build_matcher(cfg.matching)))
+
+
 def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
     from endomd_batch.data.framestore import FrameStore
     from endomd_batch.data.ingest import FrameRange, ingest_sequence
@@ -157,8 +183,10 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
     ih = _store_hash(store_path)
     matcher = build_matcher(cfg.matching)
     ch = matcher_key(matcher)
-    if _unchanged(recorded, ih, ch, [cache_path_for(store_path, ch)], spec.force):
+    cache = cache_path_for(store_path, ch)
+    if _unchanged(recorded, ih, ch, [cache], spec.force) and not drop_damaged_cache(cache):
         return _Done("unchanged", ih, ch)
+    drop_damaged_cache(cache)
     with FrameStore(store_path) as store:
         cached = CachedMatcher.open(matcher, store_path, ih)
         try:
@@ -188,6 +216,7 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
     if _unchanged(recorded, ih, ch, [out / n for n in SLAM_OUTPUTS], spec.force):
         return _Done("unchanged", ih, ch)
     cfg = _config(spec, device)
+    drop_damaged_cache(_cache_path(cfg, store_path))
     res = run_slam_stage(store_path, out, cfg,
                          progress=None if progress is None else (lambda d, n, _log: progress(d, n)))
     return _Done("ran", ih, ch, res.n_frames,
@@ -255,11 +284,24 @@ def describe_error(exc: BaseException, where: str | None = None) -> str:
     return " / ".join(p.strip() for p in text.splitlines() if p.strip())
 
 
+def sweep_partial_files(out_dir: Path) -> list[Path]:
+    """Remove the temporaries (`.<name>.*.part<ext>`, see atomic.py) a killed attempt left in a
+    sequence folder. Safe at the start of a job: one job of a sequence runs at a time."""
+    removed = []
+    if out_dir.is_dir():
+        for p in out_dir.rglob(".*.part*"):
+            if p.is_file():
+                p.unlink(missing_ok=True)
+                removed.append(p)
+    return removed
+
+
 def execute(spec: JobSpec, device: str, recorded: tuple[str | None, str | None] = (None, None),
             progress: Progress | None = None) -> JobResult:
     """Run one job; every failure comes back as a `failed` result with a one-line reason."""
     t0 = time.perf_counter()
     try:
+        sweep_partial_files(Path(spec.out_dir))
         done = _RUNNERS[spec.stage](spec, device, recorded, progress)
     except Exception as exc:  # the job fails alone; the worker lives on for the next one
         return JobResult(spec.seq_id, spec.stage, "failed", "error", time.perf_counter() - t0,

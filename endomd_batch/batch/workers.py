@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from endomd_batch.batch.stages import STAGES
 from endomd_batch.errors import ConfigError, EndoMDError
 
 POLL_S = 0.25
@@ -109,6 +110,20 @@ def set_thread_count(threads: int) -> None:
     cv2.setNumThreads(threads)
 
 
+def record_result(ledger, claim, wid, res, ledger_s: float = 0.0) -> Event:
+    """Write a job's result to the ledger (failed → retry or fail); the `end` event for it."""
+    t0 = time.perf_counter()
+    if res.state == "failed":
+        state = ledger.fail(claim, wid, res.note or "failed", res.seconds)
+    else:
+        state = res.state
+        ledger.finish(claim, wid, res.state, res.outcome, res.seconds, res.input_hash,
+                      res.config_hash, res.n_frames, res.note)
+    return Event("end", claim.seq_id, claim.stage, state=state, outcome=res.outcome,
+                 seconds=res.seconds, note=res.note, worker=wid.name, done=res.n_frames or 0,
+                 ledger_s=ledger_s + time.perf_counter() - t0)
+
+
 def _watch(ledger_path: Path, wid, stale_after_s: float, heartbeat_s: float,
            parent_pid: int, stop: threading.Event) -> None:
     """Heartbeat the held job; exit at once when the parent is gone (no orphan workers)."""
@@ -158,17 +173,7 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
 
             spec = JobSpec.from_dict(claim.spec)
             res = execute(spec, plan.device, (claim.input_hash, claim.config_hash), progress)
-            t_record = time.perf_counter()
-            if res.state == "failed":
-                state = ledger.fail(claim, wid, res.note or "failed", res.seconds)
-            else:
-                state = res.state
-                ledger.finish(claim, wid, res.state, res.outcome, res.seconds, res.input_hash,
-                              res.config_hash, res.n_frames, res.note)
-            events.put(Event("end", claim.seq_id, claim.stage, state=state, outcome=res.outcome,
-                             seconds=res.seconds, note=res.note, worker=wid.name,
-                             done=res.n_frames or 0,
-                             ledger_s=t_claim + time.perf_counter() - t_record))
+            events.put(record_result(ledger, claim, wid, res, t_claim))
     except EndoMDError as exc:  # the ledger itself failed (disk full, unwritable): stop all
         events.put(Event("fatal", note=str(exc), worker=wid.name))
         raise SystemExit(4) from None
@@ -213,7 +218,8 @@ class LocalExecutor:
 
         # a crash loop cannot go on for ever: each death costs the held job an attempt, and
         # this caps deaths between jobs
-        cap = self.max_respawns if self.max_respawns is not None else 4 * len(seq_ids) * 5 + 4
+        cap = (self.max_respawns if self.max_respawns is not None
+               else 2 * len(seq_ids) * len(STAGES) + len(self.plans))
         procs = [(plan, start(plan)) for plan in self.plans]
         fatal: str | None = None
         respawns, last_hb = 0, time.monotonic()

@@ -43,6 +43,7 @@ class CohortDisplay:
         self.tasks: dict[str, int] = {}
         self.slam_done: dict[str, int] = {}
         self.frames: dict[str, int] = {}
+        self.failed: set[str] = set()  # sequences that will bring no SLAM frames
 
     def __enter__(self) -> CohortDisplay:
         self.progress.start()
@@ -57,8 +58,8 @@ class CohortDisplay:
         return self.tasks[seq]
 
     def _overall(self) -> None:
-        known = list(self.frames.values())
-        n_seq = max(len(self.tasks), len(known))
+        known = [n for s, n in self.frames.items() if s not in self.failed]
+        n_seq = max(len(set(self.tasks) - self.failed), len(known))
         est = sum(known) + (n_seq - len(known)) * (sum(known) / len(known) if known else 0)
         self.progress.update(self.overall, completed=sum(self.slam_done.values()),
                              total=est or None)
@@ -83,6 +84,8 @@ class CohortDisplay:
         elif ev.kind == "end":
             what = ev.outcome if ev.state in ("done", "skipped") else ev.state
             self.progress.update(t, description=f"{ev.seq_id} · {ev.stage} {what}")
+            if ev.state == "failed":
+                self.failed.add(ev.seq_id)
             if ev.stage == "ingest" and ev.done:
                 self.frames.setdefault(ev.seq_id, ev.done)
             if ev.stage == "slam" and ev.state == "done":

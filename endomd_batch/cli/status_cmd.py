@@ -45,6 +45,7 @@ def status(
     console.print(", ".join(f"{n} {s}" for s, n in sorted(counts.items())) or "no jobs")
     # errors below the table, one line each, so they are never cut by a narrow terminal
     for r in rows:
-        if r.error and r.state != "done":
-            console.print(f"{r.seq_id}/{r.stage} ({r.state}): {r.error}", markup=False,
+        why = r.error if r.state != "skipped" else r.note
+        if why and r.state != "done":
+            console.print(f"{r.seq_id}/{r.stage} ({r.state}): {why}", markup=False,
                           soft_wrap=True)
