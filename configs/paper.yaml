@@ -23,3 +23,5 @@ decomposition:
   transient_per_frame: 1000  # N_t (Eq. 8)
   w_transient: 0.01          # w_tr (Eq. 7)
   w_background: 0.01         # w_bg (Eq. 7)
+render:
+  light_falloff_exponent: 0.0  # the paper renders stored colours (no model of the scope's light)

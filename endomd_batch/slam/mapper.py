@@ -29,7 +29,7 @@ from endomd_batch.slam.transient import (
 )
 from endomd_batch.splat import Camera, GaussianField, render
 from endomd_batch.splat.densify import densify_from_frame, prune
-from endomd_batch.splat.render import FieldRender, RenderResult, render_field
+from endomd_batch.splat.render import FieldRender, RenderResult, light_scale, render_field
 
 
 @dataclass
@@ -184,6 +184,20 @@ class StaticMapper:
         self.last_transient = ts
         return ts
 
+    def _albedo(self, view: MapView) -> torch.Tensor:
+        """The frame's colours divided by the light falloff at each pixel's distance, so that new
+        static Gaussians render back to the observed colours (identity when the falloff is off)."""
+        r = self.cfg.render
+        if r.light_falloff_exponent == 0.0:
+            return view.rgb
+        cam = self.camera
+        h, w = view.depth.shape
+        v, u = torch.meshgrid(torch.arange(h, device=view.depth.device),
+                              torch.arange(w, device=view.depth.device), indexing="ij")
+        ray = torch.sqrt(((u - cam.cx) / cam.fx) ** 2 + ((v - cam.cy) / cam.fy) ** 2 + 1.0)
+        scale = light_scale(view.depth * ray, r)
+        return view.rgb / scale.unsqueeze(-1)
+
     def _maybe_recycle(self, ts: TransientSet, view: MapView, pred_rgb: torch.Tensor) -> int:
         d = self.cfg.decomposition
         if ts.steps % d.recycle_every_iterations:
@@ -195,8 +209,8 @@ class StaticMapper:
         c = self.cfg
         before = self.render(view.world_to_camera) if len(self.field) else None
         added = densify_from_frame(
-            self.field, view.rgb, view.depth, self.camera, view.world_to_camera, c.densify,
-            render=before.static if before is not None else None,
+            self.field, self._albedo(view), view.depth, self.camera, view.world_to_camera,
+            c.densify, render=before.static if before is not None else None,
         )
         self._new_transient_set(view, gated=True)
         loss_val, recycled = float("nan"), 0

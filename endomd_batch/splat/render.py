@@ -91,6 +91,26 @@ def render_field(gaussians, camera: Camera, world_to_camera: torch.Tensor,
     return FieldRender(rgb=rgb, depth=depth, depth_sum=depth_sum, alpha=alpha, visible=visible)
 
 
+def light_scale(dist_mm: torch.Tensor, settings: RenderSettings) -> torch.Tensor:
+    """(light_reference / d)^exponent: the camera-attached light's falloff at distance d."""
+    d = dist_mm.clamp_min(settings.near_mm)
+    return (settings.light_reference_mm / d) ** settings.light_falloff_exponent
+
+
+def lit(gaussians, world_to_camera: torch.Tensor, settings: RenderSettings):
+    """The static field as the camera's light shows it from this pose (see
+    RenderSettings.light_falloff_exponent); unchanged when the falloff is off."""
+    if settings.light_falloff_exponent == 0.0:
+        return gaussians
+    from endomd_batch.splat.field import Gaussians
+
+    w2c = world_to_camera.to(gaussians.means)
+    dist = (gaussians.means @ w2c[:3, :3].T + w2c[:3, 3]).norm(dim=1)
+    colors = gaussians.colors * light_scale(dist, settings).unsqueeze(1)
+    return Gaussians(gaussians.means, gaussians.log_scales, gaussians.logit_opacities, colors,
+                     gaussians.quats)
+
+
 def render(fields, camera: Camera, world_to_camera: torch.Tensor | Sequence[torch.Tensor],
            settings: RenderSettings | None = None) -> RenderResult:
     """Render a static field, or (static, transient) composited per Eq. 6.
@@ -113,7 +133,7 @@ def render(fields, camera: Camera, world_to_camera: torch.Tensor | Sequence[torc
         if len(poses) != len(fields):
             raise InputError(f"got {len(poses)} poses for {len(fields)} fields")
 
-    static = render_field(fields[0], camera, poses[0], settings)
+    static = render_field(lit(fields[0], poses[0], settings), camera, poses[0], settings)
     rgb_s = static.rgb
     if any(settings.background_rgb):
         bg = torch.tensor(settings.background_rgb, dtype=rgb_s.dtype, device=rgb_s.device)

@@ -79,6 +79,16 @@ class RenderSettings(BaseModel):
         1.0e-6, gt=0,
         description="Expected depth = accumulated depth / alpha where alpha exceeds this, else 0.",
     )
+    light_falloff_exponent: float = Field(
+        0.0, ge=0.0, le=4.0,
+        description="The endoscope's light sits at the camera, so a surface point's brightness "
+        "changes with its distance d from it: the static field's colours are rendered times "
+        "(light_reference_mm / d)^exponent (0: off, colours as stored). Radiance falls as 1/d^2; "
+        "an sRGB-encoded image sees about d^-0.9.",
+    )
+    light_reference_mm: float = Field(
+        20.0, gt=0.0, description="Distance at which stored static colours are rendered as is."
+    )
     background_rgb: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0),
         description="Colour behind the static field: rgb += (1 - alpha_static) * background.",
