@@ -27,6 +27,8 @@ def slam(
             status.update(f"slam {store.name}: frame {done}/{total} · {log.path.value} · "
                           f"ρ={log.rho:.2f} · {log.n_static} Gaussians")
 
-        res = run_slam_stage(store, out, cfg, progress=progress)
-    console.print(f"{out}: {res.n_frames} frames in {res.seconds:.1f} s, {res.n_keyframes} keyframes, "
-                  f"{res.n_static} static Gaussians")
+        res = run_slam_stage(store, out, cfg, progress=progress,
+                             report=lambda msg: console.print(f"[yellow]{msg}[/yellow]"))
+    resumed = "" if res.resumed_from is None else f" (resumed after frame {res.resumed_from})"
+    console.print(f"{out}: {res.n_frames} frames in {res.seconds:.1f} s{resumed}, "
+                  f"{res.n_keyframes} keyframes, {res.n_static} static Gaussians")
