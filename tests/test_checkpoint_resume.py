@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import filecmp
+import json
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,8 @@ def test_resume_after_an_interruption_equals_the_uninterrupted_run(store, refere
     res = run_slam_stage(store, out, load_config(None, OVERRIDES))
     assert res.resumed_from == 8 and res.notes == ()
     _assert_same_outputs(reference, out)
+    info = json.loads((out / "slam_run.json").read_text())
+    assert info["resumed_from"] == 8 and info["frames"] == 22 and info["peak_rss_mb"] > 50
 
 
 def test_a_corrupt_checkpoint_is_reported_and_the_previous_one_used(store, reference, tmp_path,

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from endomd_batch.atomic import write_text_atomic
 from endomd_batch.batch.checkpoints import CheckpointStore, result_config_hash
@@ -59,6 +60,19 @@ def write_slam_outputs(out_dir: Path, store: FrameStore, result: SlamResult,
     write_text_atomic(out_dir / "config.yaml", config_to_yaml(cfg))
 
 
+RUN_INFO_NAME = "slam_run.json"
+
+
+def _peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far (MB; Linux reports KiB), or None."""
+    try:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except (ImportError, OSError):
+        return None
+
+
 def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
                    progress: Callable[[int, int | None, object], None] | None = None,
                    resume: bool = True, report: Callable[[str], None] | None = None,
@@ -86,6 +100,8 @@ def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
         writer = None
         try:
             system = SlamSystem(cfg, store.K, store.width, store.height, matcher)
+            if system.device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats(system.device)
             loaded = ckpts.load_latest(note) if resume else None
             start = 0
             if loaded is not None:
@@ -115,6 +131,15 @@ def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
         finally:
             matcher.close()
         write_slam_outputs(out_dir, store, result, cfg)
+        write_text_atomic(out_dir / RUN_INFO_NAME, json.dumps({
+            "seconds": time.perf_counter() - t0,
+            "device": str(system.device),
+            "frames": len(result.logs),
+            "resumed_from": loaded.n_processed if loaded else None,
+            "peak_rss_mb": _peak_rss_mb(),
+            "cuda_peak_mb": (torch.cuda.max_memory_allocated(system.device) / 2**20
+                             if system.device.type == "cuda" else None),
+        }, indent=1) + "\n")
     return SlamStageResult(out_dir, len(result.logs), time.perf_counter() - t0,
                            len(result.mapper.field), len(result.keyframes),
                            matcher.computed_pairs, loaded.n_processed if loaded else None,

@@ -9,7 +9,7 @@ def _floats(rows: list[dict[str, str]], key: str) -> np.ndarray:
     return np.asarray([float(r[key]) for r in rows], np.float64)
 
 
-def runtime_metrics(rows: list[dict[str, str]]) -> dict:
+def runtime_metrics(rows: list[dict[str, str]], run_info: dict | None = None) -> dict:
     """Tracking and mapping s/frame (mean over processed frames) and the throughput they allow.
 
     track_ms/map_ms are wall-clock times measured by the SLAM loop per frame on the run's device
@@ -31,9 +31,11 @@ def runtime_metrics(rows: list[dict[str, str]]) -> dict:
         "total_s_per_frame": float(total.mean()),
         "fps": float(1.0 / total.mean()) if total.mean() > 0 else None,
         "slam_seconds": float(total.sum()),
-        "peak_memory_mb": None,
-        "peak_memory_note": "not recorded: the SLAM stage logs no memory figure "
-        "(scripts/benchmark_speed.py measures it)",
+        "peak_memory_mb": (run_info or {}).get("peak_rss_mb"),
+        "peak_gpu_memory_mb": (run_info or {}).get("cuda_peak_mb"),
+        "peak_memory_note": "slam_run.json: peak resident memory of the process that ran the "
+        "SLAM stage (includes what that process did before), and torch's peak CUDA allocation "
+        "during the stage" if run_info else "not recorded: no slam_run.json beside the outputs",
         "source": "frames.csv track_ms/map_ms: per-frame wall clock measured inside the SLAM "
         "loop on the run's device (mapping timer after torch.cuda.synchronize on CUDA); "
         "excludes ingest, matching-cache I/O and export",

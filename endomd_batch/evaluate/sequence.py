@@ -250,6 +250,13 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
         metrics["images"] = metrics["transient_masks"] = _unavailable(reason)
     metrics["ground_truth"] = str(gt.root) if gt is not None else None
     metrics["gate"] = gate_metrics(rows, gt)
-    metrics["runtime"] = runtime_metrics(rows)
+    run_info_path = out_dir / "slam_run.json"
+    run_info = None
+    if run_info_path.is_file():
+        try:
+            run_info = json.loads(run_info_path.read_text())
+        except (OSError, ValueError):
+            raise InputError("not a readable JSON file", run_info_path) from None
+    metrics["runtime"] = runtime_metrics(rows, run_info)
     write_text_atomic(out_dir / METRICS_NAME, json.dumps(metrics, indent=1, allow_nan=False) + "\n")
     return metrics

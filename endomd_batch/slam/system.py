@@ -338,6 +338,8 @@ class SlamSystem:
             if self.mode is Mode.TRACKING:
                 self.mode = Mode.LOST
                 self.lost_since = idx
+        if self.device.type == "cuda":  # relocalization renders run asynchronously
+            torch.cuda.synchronize(self.device)
         track_ms = (time.perf_counter() - t0) * 1000.0
         mapped = ok or not memory
         map_ms, fraction = 0.0, None
