@@ -48,3 +48,20 @@ def _load(path):
     from endomd_batch.batch.manifest import load_manifest
 
     return load_manifest(path)
+
+
+def test_an_unreachable_ray_address_is_a_one_line_error_at_once():
+    import socket
+    import time
+
+    from endomd_batch.batch.ray_executor import check_reachable
+    from endomd_batch.errors import EndoMDError
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # a port nobody listens on
+    t0 = time.monotonic()
+    with pytest.raises(EndoMDError, match=f"cannot reach Ray at 127.0.0.1:{port}"):
+        check_reachable(f"127.0.0.1:{port}")
+    assert time.monotonic() - t0 < 5

@@ -40,6 +40,19 @@ def _import_ray():
     return ray
 
 
+def check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast on an unreachable `host:port` / `ray://host:port` (ray.init would retry for
+    minutes); 'auto' and other forms are left to Ray."""
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise EndoMDError(f"cannot reach Ray at {address} ({exc.strerror or exc})") from None
+
+
 class RayExecutor:
     def __init__(self, plans: list[WorkerPlan], address: str | None = None,
                  heartbeat_s: float = 2.0):
@@ -56,6 +69,8 @@ class RayExecutor:
             # a private local instance for this run, bound to localhost
             kwargs.update(num_cpus=sum(p.threads for p in self.plans if p.device == "cpu") or None,
                           _node_ip_address="127.0.0.1")
+        if self.address is not None:
+            check_reachable(self.address)
         try:
             ray.init(address=self.address, **kwargs)
         except (ConnectionError, RuntimeError, ValueError) as exc:

@@ -240,7 +240,7 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
         return _Done("ran", ih, ch, note="mesh export disabled (export.mesh: false)")
     if _unchanged(recorded, ih, ch, [out / "mesh.ply"], spec.force):
         return _Done("unchanged", ih, ch)
-    res = export_mesh(out, store_path, cfg)
+    res = export_mesh(out, store_path, cfg, device)
     return _Done("ran", ih, ch, note=f"mesh: {res.n_views} views, {res.n_triangles} triangles")
 
 

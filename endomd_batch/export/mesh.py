@@ -49,26 +49,27 @@ def reliable_keyframes(rows: list[dict[str, str]], max_views: int) -> list[int]:
 
 def render_static_views(ply_path: Path, K: np.ndarray, width: int, height: int,
                         poses_c2w: list[np.ndarray], render_settings,
-                        settings: ExportSettings) -> list[RGBDView]:
-    """Render the static field of `ply_path` at each pose; depth kept where alpha ≥ min_alpha."""
+                        settings: ExportSettings, device: str = "cpu") -> list[RGBDView]:
+    """Render the static field of `ply_path` at each pose (on `device`: the worker's GPU renders
+    hundreds of full-size keyframes in seconds); depth kept where alpha ≥ min_alpha."""
     import torch
 
     from endomd_batch.splat.camera import Camera
     from endomd_batch.splat.ply import read_ply
     from endomd_batch.splat.render import render
 
-    gaussians = read_ply(ply_path)
+    gaussians = read_ply(ply_path, device=device)
     camera = Camera.from_K(K, width, height)
     views = []
     with torch.no_grad():
         for c2w in poses_c2w:
-            w2c = torch.from_numpy(np.linalg.inv(c2w)).to(torch.float32)
+            w2c = torch.from_numpy(np.linalg.inv(c2w)).to(device=device, dtype=torch.float32)
             res = render(gaussians, camera, w2c, render_settings)
-            alpha = res.alpha.numpy()
-            depth = res.depth.numpy().astype(np.float32)
+            alpha = res.alpha.cpu().numpy()
+            depth = res.depth.cpu().numpy().astype(np.float32)
             # the silhouette-normalised depth is unreliable where few Gaussians cover a pixel
             depth = np.where((alpha >= settings.min_alpha) & np.isfinite(depth), depth, 0.0)
-            rgb = (res.static_rgb.clamp(0, 1).numpy() * 255.0).round().astype(np.uint8)
+            rgb = (res.static_rgb.clamp(0, 1).cpu().numpy() * 255.0).round().astype(np.uint8)
             views.append(RGBDView(rgb, depth.astype(np.float32), np.asarray(K, np.float64),
                                   np.asarray(c2w, np.float64)))
     return views
@@ -138,7 +139,7 @@ def write_mesh(path: Path, mesh) -> None:
             raise InputError("open3d could not write the mesh", path)
 
 
-def export_mesh(out_dir: Path, store_path: Path, cfg) -> MeshResult:
+def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> MeshResult:
     """Fuse `out_dir`'s static field at its reliable keyframes into `out_dir/mesh.ply`."""
     from endomd_batch.data.framestore import FrameStore
     from endomd_batch.export.frames_csv import read_frames_csv
@@ -159,7 +160,7 @@ def export_mesh(out_dir: Path, store_path: Path, cfg) -> MeshResult:
     with FrameStore(store_path) as store:
         K, width, height = store.K, store.width, store.height
     views = render_static_views(out_dir / "static_gaussians.ply", K, width, height,
-                                [by_frame[f] for f in frames], cfg.render, settings)
+                                [by_frame[f] for f in frames], cfg.render, settings, device)
     mesh = fuse_tsdf(views, settings)
     mesh, removed = remove_fragments(mesh, settings)
     mesh = canonical_mesh(mesh)
