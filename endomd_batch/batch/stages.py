@@ -6,11 +6,11 @@ inside the sequence's own output folder. Each stage first hashes its inputs and 
 config; when both equal those of its last success (recorded in the ledger) and its outputs exist,
 it is skipped as `unchanged`.
 
-The "match" stage precomputes what the SLAM will ask the matcher for without knowing its state:
-the global descriptor of every frame (keyframes and relocalization queries use them) and the
-matches of every consecutive pair (the SLAM tracks a frame against the previous one right after a
-keyframe and while lost). They go into the same HDF5 MatchCache the SLAM reads, so its hits are
-free; pairs against older keyframes (known only during the run) stay the SLAM's to compute.
+The "match" stage precomputes what the SLAM will ask the matcher for whatever its state: the
+global descriptor of every frame (every keyframe and relocalization query uses one), into the
+same HDF5 MatchCache the SLAM reads. Pairs are left to the SLAM: it matches a frame against its
+current keyframe, known only during the run; precomputing consecutive pairs was measured to hit
+5 of the 39 pairs a 40-frame demo sequence needed, at ~1.8 MB of cache per pair at 675×540.
 """
 
 from __future__ import annotations
@@ -190,20 +190,14 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
     with FrameStore(store_path) as store:
         cached = CachedMatcher.open(matcher, store_path, ih)
         try:
-            prev = None
             for f in store:
-                img = MatchImage(f.position, f.rgb)
-                cached.descriptor(img)
-                if prev is not None:
-                    cached.match(prev, img)
-                prev = img
+                cached.descriptor(MatchImage(f.position, f.rgb))
                 if progress is not None:
                     progress(f.position + 1, len(store))
         finally:
             cached.close()
         n = len(store)
-    return _Done("ran", ih, ch, n, f"{cached.computed_pairs} pairs, "
-                 f"{cached.computed_descriptors} descriptors computed")
+    return _Done("ran", ih, ch, n, f"{cached.computed_descriptors} descriptors computed")
 
 
 def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
