@@ -68,8 +68,8 @@ def _h5_content(path: Path) -> dict:
 
 
 def assert_same_outputs(ref: Path, other: Path) -> None:
-    """Byte-identical files, except: frames.csv and metrics.json without their timings, HDF5 by
-    content (layout may depend on write order)."""
+    """Byte-identical files, except: frames.csv, metrics.json and slam_run.json without their
+    timings (and resume point), HDF5 by content (layout may depend on write order)."""
     def files(root):
         return sorted(str(p.relative_to(root)) for p in root.rglob("*")
                       if p.is_file() and p.name not in NOT_COMPARED and ".matches." not in p.name)
@@ -79,6 +79,11 @@ def assert_same_outputs(ref: Path, other: Path) -> None:
         a, b = ref / rel, other / rel
         if a.name == "frames.csv":
             assert _frames_csv_without_timings(a) == _frames_csv_without_timings(b), rel
+        elif a.name == "slam_run.json":
+            # run telemetry: seconds, peak memory and the resume point differ by nature
+            ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
+            assert {k: ja.get(k) for k in ("device", "frames")} == \
+                {k: jb.get(k) for k in ("device", "frames")}, rel
         elif a.name == "metrics.json":
             ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
             ja.pop("runtime", None), jb.pop("runtime", None)
