@@ -22,6 +22,8 @@ TINY_CONFIG = {
     "decomposition": {"transient_per_frame": 50},
     "render": {"backend": "torch"},
     "export": {"voxel_mm": 1.0, "trunc_mm": 4.0},
+    # checkpoints every 3 frames, so killed SLAM jobs resume from one (10-frame sequences)
+    "checkpoint": {"every_frames": 3},
 }
 REPO = Path(__file__).resolve().parents[1]
 TIMING_COLUMNS = {"track_ms", "map_ms"}
@@ -69,10 +71,13 @@ def _h5_content(path: Path) -> dict:
 
 def assert_same_outputs(ref: Path, other: Path) -> None:
     """Byte-identical files, except: frames.csv, metrics.json and slam_run.json without their
-    timings (and resume point), HDF5 by content (layout may depend on write order)."""
+    timings (and resume point), HDF5 by content (layout may depend on write order), and the SLAM
+    checkpoints (their per-frame log has timings; what they restore is in the outputs)."""
     def files(root):
+        # checkpoints hold the per-frame log with its timings: compared through the outputs
         return sorted(str(p.relative_to(root)) for p in root.rglob("*")
-                      if p.is_file() and p.name not in NOT_COMPARED and ".matches." not in p.name)
+                      if p.is_file() and p.name not in NOT_COMPARED and ".matches." not in p.name
+                      and "checkpoints" not in p.relative_to(root).parts)
 
     assert files(ref) == files(other)
     for rel in files(ref):

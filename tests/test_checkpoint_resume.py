@@ -120,3 +120,32 @@ def test_no_pickle_in_checkpoints(store, tmp_path, one_torch_thread):
     blob = torch.load(out / CHECKPOINT_DIR / "000004.pt", weights_only=True)
     assert blob["header"]["n_processed"] == 4
     assert len(blob["state"]["poses"]) == 4
+
+
+def test_a_sigkilled_slam_command_resumes_to_the_same_result(store, reference, tmp_path):
+    """The real thing: `endomd-batch slam` killed with SIGKILL once a checkpoint exists, then run
+    again, ends where an uninterrupted run ends."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "endomd_batch", "slam", str(store), str(out)]
+    for o in OVERRIDES:
+        cmd += ["--set", o]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the reference ran on one thread
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while not list((out / CHECKPOINT_DIR).glob("000008.pt")) and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "trajectory.txt").exists()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "resumed after frame" in done.stderr
+    _assert_same_outputs(reference, out)

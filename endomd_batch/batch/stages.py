@@ -211,11 +211,15 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
         return _Done("unchanged", ih, ch)
     cfg = _config(spec, device)
     drop_damaged_cache(_cache_path(cfg, store_path))
-    res = run_slam_stage(store_path, out, cfg,
+    # a rerun after an interruption continues from the newest checkpoint; --force/--restart
+    # starts afresh
+    res = run_slam_stage(store_path, out, cfg, resume=not spec.force,
                          progress=None if progress is None else (lambda d, n, _log: progress(d, n)))
+    resumed = "" if res.resumed_from is None else f"resumed after frame {res.resumed_from}; "
+    skipped = "".join(f"; {n}" for n in res.notes)  # checkpoints that could not be used
     return _Done("ran", ih, ch, res.n_frames,
-                 f"{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
-                 f"{res.matcher_pairs_computed} pairs matched in the SLAM")
+                 f"{resumed}{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
+                 f"{res.matcher_pairs_computed} pairs matched in the SLAM{skipped}")
 
 
 def _export_inputs(out: Path) -> list[Path]:
