@@ -93,6 +93,20 @@ class CohortDisplay:
             self._overall()
 
 
+def _print_summary(output_root: Path, console: Console) -> None:
+    """The cohort's summary.csv and Table 1 (Table 2 for an ablation cohort), from the
+    metrics.json of every sequence evaluated so far; nothing when none was."""
+    from endomd_batch.evaluate.summary import is_ablation, summary_rows, table2, write_summary
+
+    rows = summary_rows(output_root)
+    if not rows:
+        return
+    console.print(write_summary(output_root))
+    if is_ablation(rows):
+        console.print(table2(rows))
+    console.print(f"{output_root / 'summary.csv'}")
+
+
 @app.command()
 def process(
     manifest: Path = typer.Argument(..., help="Cohort manifest (YAML)."),
@@ -128,6 +142,7 @@ def process(
         stages = ", ".join(f"{k}: {v}" for k, v in o.stages.items())
         table.add_row(o.id, "ok" if o.ok else "FAILED", stages, f"{o.seconds:.1f}")
     console.print(table)
+    _print_summary(Path(m.output_root), console)
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         print(f"error: {o.id}: {o.message}", file=sys.stderr)
