@@ -149,3 +149,22 @@ def test_a_sigkilled_slam_command_resumes_to_the_same_result(store, reference, t
     assert done.returncode == 0, done.stderr
     assert "resumed after frame" in done.stderr
     _assert_same_outputs(reference, out)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_cpu_loaded_field_state_continues_on_cuda():
+    """Checkpoints load on the CPU (map_location); the field goes to the run's device while
+    Adam's step counters stay on the CPU, and optimisation continues there."""
+    from endomd_batch.splat import GaussianField
+
+    f = GaussianField.from_tensors(means=torch.rand(5, 3), log_scales=torch.zeros(5, 1),
+                                   logit_opacities=torch.zeros(5), colors=torch.rand(5, 3))
+    f.zero_grad()
+    (f.means.sum() + f.colors.sum()).backward()
+    f.step()
+    g = GaussianField.from_state_dict(f.state_dict(), f.settings, torch.device("cuda"))
+    assert g.means.is_cuda and g.moments("means")["exp_avg"].is_cuda
+    g.zero_grad()
+    (g.means.sum() + g.colors.sum()).backward()
+    g.step()

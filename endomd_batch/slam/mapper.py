@@ -130,10 +130,10 @@ class StaticMapper:
 
     def load_state_dict(self, state: dict) -> None:
         d = self.cfg.decomposition
-        self.field = GaussianField.from_state_dict(state["field"], self.cfg.field)
+        self.field = GaussianField.from_state_dict(state["field"], self.cfg.field, self.device)
         self.transients = {}
         for ts_state in state["transients"]:
-            ts = TransientSet.from_state_dict(ts_state, d)
+            ts = TransientSet.from_state_dict(ts_state, d, self.device)
             self.transients[ts.position] = ts
         last = state["last_transient"]
         if last is None:
@@ -141,7 +141,7 @@ class StaticMapper:
         elif isinstance(last, int):
             self.last_transient = self.transients[last]
         else:
-            self.last_transient = TransientSet.from_state_dict(last, d)
+            self.last_transient = TransientSet.from_state_dict(last, d, self.device)
         self.last_gated = bool(state["last_gated"])
         self.mapped_frames = int(state["mapped_frames"])
 

@@ -51,10 +51,12 @@ class TransientSet:
                 "steps": self.steps, "recycled": self.recycled}
 
     @classmethod
-    def from_state_dict(cls, state: dict, settings: DecompositionSettings) -> TransientSet:
+    def from_state_dict(cls, state: dict, settings: DecompositionSettings,
+                        device: torch.device | str | None = None) -> TransientSet:
+        w2c = state["world_to_camera"]
         return cls(position=int(state["position"]),
-                   field=GaussianField.from_state_dict(state["field"], settings.field),
-                   world_to_camera=state["world_to_camera"].clone(),
+                   field=GaussianField.from_state_dict(state["field"], settings.field, device),
+                   world_to_camera=(w2c if device is None else w2c.to(device)).clone(),
                    steps=int(state["steps"]), recycled=int(state["recycled"]))
 
 

@@ -185,18 +185,24 @@ class GaussianField:
         }
 
     @classmethod
-    def from_state_dict(cls, state: Mapping, settings: FieldSettings | None = None) -> GaussianField:
+    def from_state_dict(cls, state: Mapping, settings: FieldSettings | None = None,
+                        device: torch.device | str | None = None) -> GaussianField:
+        """Rebuild a field from state_dict(); `device`: where the parameters and moments go
+        (default: where the state's tensors are). Adam's step counters stay where they are
+        (torch keeps them on the CPU unless the optimiser is capturable)."""
         settings = settings if settings is not None else FieldSettings()
         if bool(state["isotropic"]) != settings.isotropic:
             raise InputError(
                 f"checkpointed field isotropic={state['isotropic']} does not match the settings "
                 f"(isotropic={settings.isotropic})"
             )
-        field = cls(state["params"], settings)
+        move = (lambda t: t) if device is None else (lambda t: t.to(device))  # noqa: E731
+        field = cls({k: move(v) for k, v in state["params"].items()}, settings)
         for name, st in state["optimizer"].items():
             p = field.params[name]
-            field.optimizer.state[p] = {k: (v.clone() if torch.is_tensor(v) else v)
-                                        for k, v in st.items()}
+            field.optimizer.state[p] = {
+                k: (v.clone() if k == "step" else move(v).clone()) if torch.is_tensor(v) else v
+                for k, v in st.items()}
         return field
 
 
