@@ -102,7 +102,8 @@ def test_composite_is_eq6_and_the_loss_has_the_separation_terms(camera, one_torc
     base = _cfg("decomposition.w_transient=0", "decomposition.w_background=0")
     m = v.valid
     extra = float((mapping_loss(out, v, cfg) - mapping_loss(out, v, base)).detach())
-    want = 0.01 * float(out.transient.alpha[m].mean().detach()) + 0.01 * float(
+    d = cfg.decomposition
+    want = d.w_transient * float(out.transient.alpha[m].mean().detach()) + d.w_background * float(
         (1 - out.alpha[m]).mean().detach())
     assert extra == pytest.approx(want, rel=1e-4)
 

@@ -3,17 +3,14 @@
 Each file is a torch.save of tensors and plain values only (the SLAM's state_dict plus a header),
 written atomically and read back with `torch.load(weights_only=True)`, so a checkpoint cannot run
 code. The header ties a checkpoint to its inputs: the frame store's content hash and the hash of
-the configuration that decides the result (every section but `checkpoint`, `evaluation`,
-`export` and `device`, which do not change what the SLAM computes — a run may resume on another
-GPU of the cohort's pool). A checkpoint that does not load — truncated, another schema,
+the configuration that decides the result (`batch.stages.slam_config_hash`: not `device`,
+`export`, `evaluation` or `checkpoint` — a run may resume on another GPU of the cohort's pool). A checkpoint that does not load — truncated, another schema,
 other inputs — is reported and the next older one is tried.
 """
 
 from __future__ import annotations
 
-import hashlib
 import io
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,19 +18,13 @@ from pathlib import Path
 import torch
 
 from endomd_batch.atomic import write_bytes_atomic
+from endomd_batch.batch.stages import slam_config_hash
 from endomd_batch.config import EndoMDConfig
 
 CHECKPOINT_DIR = "checkpoints"
 SCHEMA = 1
-# sections that do not change what a run computes
-_NEUTRAL_SECTIONS = ("checkpoint", "evaluation", "export", "device")
-
-
 def result_config_hash(cfg: EndoMDConfig) -> str:
-    d = cfg.model_dump(mode="json")
-    for k in _NEUTRAL_SECTIONS:
-        d.pop(k, None)
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+    return slam_config_hash(cfg.model_dump(mode="json"))
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     seq_order INTEGER NOT NULL,
     stage_order INTEGER NOT NULL,
     state TEXT NOT NULL,
-    outcome TEXT,              -- ran | unchanged | unavailable (done/skipped jobs)
+    outcome TEXT,              -- ran | unchanged (done jobs)
     attempts INTEGER NOT NULL DEFAULT 0,
     max_attempts INTEGER NOT NULL DEFAULT 3,
     worker TEXT, device TEXT, host TEXT, pid INTEGER,

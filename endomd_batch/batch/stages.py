@@ -56,7 +56,7 @@ class JobResult:
     seq_id: str
     stage: str
     state: str  # done | skipped | failed
-    outcome: str  # ran | unchanged | unavailable | error
+    outcome: str  # ran | unchanged | error
     seconds: float
     input_hash: str | None = None
     config_hash: str | None = None
@@ -112,10 +112,15 @@ def _config(spec: JobSpec, device: str | None = None):
     return cfg
 
 
+# sections that do not change what the SLAM computes: the device name (cuda:0 vs cuda:1), the later
+# stages' settings, and how often it checkpoints
+SLAM_NEUTRAL_SECTIONS = ("device", "export", "evaluation", "checkpoint")
+
+
 def slam_config_hash(config: dict[str, Any]) -> str:
-    """What the SLAM's result depends on: everything but the device name and the later stages'
-    sections (cuda:0 vs cuda:1 or a new mesh voxel size must not rerun the SLAM)."""
-    return hash_json({k: v for k, v in config.items() if k not in ("device", "export", "evaluation")})
+    """What the SLAM's result depends on (a resolved config, model_dump in json mode): the slam
+    stage's skip test and the checkpoints' compatibility test both use it."""
+    return hash_json({k: v for k, v in config.items() if k not in SLAM_NEUTRAL_SECTIONS})
 
 
 def _unchanged(recorded: tuple[str | None, str | None], ih: str, ch: str, outputs: list[Path],
@@ -243,10 +248,8 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
 
 
 def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
-    try:
-        from endomd_batch.evaluate.sequence import evaluate_sequence
-    except ImportError:
-        return _Done("unavailable", None, None, note="skipped: evaluation not available")
+    from endomd_batch.evaluate.sequence import evaluate_sequence
+
     out = Path(spec.out_dir)
     gt = Path(spec.gt_dir) if spec.gt_dir else None
     inputs = _export_inputs(out) + [out / "trajectory_gt.txt", out / "mesh.ply"]
@@ -304,6 +307,5 @@ def execute(spec: JobSpec, device: str, recorded: tuple[str | None, str | None] 
     except Exception as exc:  # the job fails alone; the worker lives on for the next one
         return JobResult(spec.seq_id, spec.stage, "failed", "error", time.perf_counter() - t0,
                          note=describe_error(exc, spec.out_dir))
-    state = "skipped" if done.outcome == "unavailable" else "done"
-    return JobResult(spec.seq_id, spec.stage, state, done.outcome, time.perf_counter() - t0,
+    return JobResult(spec.seq_id, spec.stage, "done", done.outcome, time.perf_counter() - t0,
                      done.input_hash, done.config_hash, done.n_frames, done.note)

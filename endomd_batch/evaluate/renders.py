@@ -12,12 +12,10 @@ import torch
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.errors import InputError
 from endomd_batch.export.exr import mask_name, read_alpha_exr
+from endomd_batch.export.transient import MASK_DIR, RENDERS_NAME
 from endomd_batch.splat.camera import Camera
 from endomd_batch.splat.ply import read_ply
 from endomd_batch.splat.render import render
-
-TRANSIENT_H5 = "transient_renders.h5"
-TRANSIENT_DIR = "transient"
 
 
 def eval_device(cfg: EndoMDConfig) -> torch.device:
@@ -63,8 +61,8 @@ class TransientOutputs:
     """The transient field a run exported: per-frame alpha (EXR) and/or colour (HDF5)."""
 
     def __init__(self, out_dir: Path):
-        self.exr_dir = out_dir / TRANSIENT_DIR
-        self.h5_path = out_dir / TRANSIENT_H5
+        self.exr_dir = out_dir / MASK_DIR
+        self.h5_path = out_dir / RENDERS_NAME
         self._h5 = None
         self._row: dict[int, int] = {}
         if self.h5_path.is_file():

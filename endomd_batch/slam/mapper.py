@@ -241,26 +241,26 @@ class StaticMapper:
 
     def fit_transient_only(self, view: MapView) -> MapStats:
         """Gate closed: the static field stays frozen; fit only this frame's transient set over
-        the static render at the (unreliable) pose estimate, colour and w_tr terms only."""
+        the static render at the (unreliable) pose estimate."""
         c, d = self.cfg, self.cfg.decomposition
         ts = self._new_transient_set(view, gated=False)
         iters = c.mapping.iterations if d.transient_only_iterations is None \
             else d.transient_only_iterations
         if ts is None or iters == 0:
             return MapStats(0, 0, 0, float("nan"))
-        static_rgb = self.render(view.world_to_camera).static_rgb  # frozen: rendered once
-        m = view.valid
-        n = m.sum().clamp_min(1)
+        static = self.render(view.world_to_camera)  # frozen: rendered once
         loss_val, recycled = float("nan"), 0
         for _ in range(iters):
             ts.field.zero_grad()
             tr = render_field(ts.field, self.camera, ts.world_to_camera, c.render)
-            rgb = composite(static_rgb, tr)
-            loss = (c.mapping.lambda_rgb * (rgb - view.rgb).abs().sum(-1)[m].sum() / (3 * n)
-                    + d.w_transient * tr.alpha[m].sum() / n)
+            out = RenderResult(rgb=composite(static.static_rgb, tr), depth=static.depth,
+                               alpha=static.alpha, static_rgb=static.static_rgb,
+                               static=static.static, transient=tr)
+            # Eq. 7 as for a mapped frame; its depth and w_bg terms are constants here
+            loss = mapping_loss(out, view, c)
             loss.backward()
             ts.field.step()
             ts.steps += 1
-            recycled += self._maybe_recycle(ts, view, rgb)
+            recycled += self._maybe_recycle(ts, view, out.rgb)
             loss_val = float(loss.detach())
         return MapStats(0, 0, iters, loss_val, recycled)

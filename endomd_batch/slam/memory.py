@@ -42,6 +42,13 @@ class KeyframeBank:
     def latest(self) -> Keyframe | None:
         return self._kfs[-1] if self._kfs else None
 
+    def restore(self, keyframes: list[Keyframe], evicted: int) -> None:
+        """Refill the bank as a checkpoint left it (oldest first), without evicting."""
+        if len(keyframes) > self.max_size:
+            raise ValueError(f"{len(keyframes)} keyframes do not fit a bank of {self.max_size}")
+        self._kfs = list(keyframes)
+        self.evicted = evicted
+
     def add(self, kf: Keyframe) -> None:
         self._kfs.append(kf)
         if len(self._kfs) > self.max_size:

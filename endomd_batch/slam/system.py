@@ -437,13 +437,10 @@ class SlamSystem:
             return Keyframe(f.position, n(d["pose"]), f.rgb, f.depth, f.valid, n(d["descriptor"]))
 
         self.mode = Mode(state["mode"])
+        kfs = [keyframe(d) for d in state["bank"]["keyframes"]]
         self.bank = KeyframeBank(self.cfg.memory.bank_size, self.cfg.memory.protect_recent)
-        by_pos: dict[int, Keyframe] = {}
-        for d in state["bank"]["keyframes"]:
-            k = keyframe(d)
-            self.bank._kfs.append(k)
-            by_pos[k.position] = k
-        self.bank.evicted = int(state["bank"]["evicted"])
+        self.bank.restore(kfs, int(state["bank"]["evicted"]))
+        by_pos = {k.position: k for k in kfs}
         ref = state["ref"]
         self.ref = None if ref is None else by_pos.get(int(ref["position"])) or keyframe(ref)
         self.poses = [n(p) for p in state["poses"]]
@@ -499,17 +496,3 @@ def _log_state(lg: FrameLog) -> dict:
 
 def _log_from_state(d: dict) -> FrameLog:
     return FrameLog(**{**d, "path": FramePath(d["path"])})
-
-
-def run_sequence(frames, cfg: EndoMDConfig, K: np.ndarray, width: int, height: int,
-                 matcher: MatcherLike, device: torch.device | None = None,
-                 progress=None, on_transient: Callable[[TransientFrame], None] | None = None
-                 ) -> SlamResult:
-    """Run the loop over an iterable of Frames (e.g. a FrameStore)."""
-    system = SlamSystem(cfg, K, width, height, matcher, device, on_transient)
-    n = len(frames) if hasattr(frames, "__len__") else None
-    for i, f in enumerate(frames):
-        log = system.process(f)
-        if progress is not None:
-            progress(i + 1, n, log)
-    return system.result()

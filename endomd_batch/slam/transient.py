@@ -27,6 +27,7 @@ import torch
 from endomd_batch.config.models import DecompositionSettings
 from endomd_batch.errors import InputError
 from endomd_batch.splat import Camera, GaussianField
+from endomd_batch.splat.densify import pixel_gaussians
 from endomd_batch.splat.field import reset_gaussians
 from endomd_batch.splat.render import FieldRender, render_field
 from endomd_batch.splat.settings import RenderSettings
@@ -40,7 +41,6 @@ class TransientSet:
     field: GaussianField
     world_to_camera: torch.Tensor  # (4, 4): the only view the set is rendered in
     steps: int = 0  # optimisation steps taken (the recycling schedule counts these)
-    recycled: int = 0  # slots recycled so far
 
     def render(self, camera: Camera, settings: RenderSettings) -> FieldRender:
         return render_field(self.field, camera, self.world_to_camera, settings)
@@ -48,7 +48,7 @@ class TransientSet:
     def state_dict(self) -> dict:
         return {"position": self.position, "field": self.field.state_dict(),
                 "world_to_camera": self.world_to_camera.detach().clone(),
-                "steps": self.steps, "recycled": self.recycled}
+                "steps": self.steps}
 
     @classmethod
     def from_state_dict(cls, state: dict, settings: DecompositionSettings,
@@ -57,7 +57,7 @@ class TransientSet:
         return cls(position=int(state["position"]),
                    field=GaussianField.from_state_dict(state["field"], settings.field, device),
                    world_to_camera=(w2c if device is None else w2c.to(device)).clone(),
-                   steps=int(state["steps"]), recycled=int(state["recycled"]))
+                   steps=int(state["steps"]))
 
 
 def sample_pixels(valid: torch.Tensor, n: int, rng: np.random.Generator,
@@ -93,41 +93,14 @@ def initial_scale_mm(depth_mm: torch.Tensor, camera: Camera, n: int,
     return settings.scale_factor * spacing_px * depth_mm / camera.focal_mean
 
 
-def backproject(v: torch.Tensor, u: torch.Tensor, depth_mm: torch.Tensor, camera: Camera,
-                world_to_camera: torch.Tensor) -> torch.Tensor:
-    """World coordinates of pixels (v, u) at their depth: T_t^{-1}(D(u) K^{-1} ū) (Eq. 8)."""
-    z = depth_mm[v, u]
-    x = (u.to(z.dtype) - camera.cx) / camera.fx * z
-    y = (v.to(z.dtype) - camera.cy) / camera.fy * z
-    p_cam = torch.stack([x, y, z], 1)
-    R, t = world_to_camera[:3, :3].to(z.dtype), world_to_camera[:3, 3].to(z.dtype)
-    return (p_cam - t) @ R
-
-
-def _logit(p: float) -> float:
-    return math.log(p / (1.0 - p))
-
-
 def new_params(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
                camera: Camera, world_to_camera: torch.Tensor, n_total: int,
                settings: DecompositionSettings) -> dict[str, torch.Tensor]:
     """Parameters of transient Gaussians at pixels (v, u): on the surface, the frame's colour,
-    the small initial opacity."""
-    z = depth_mm[v, u]
-    n = v.numel()
-    params = {
-        "means": backproject(v, u, depth_mm, camera, world_to_camera),
-        "log_scales": initial_scale_mm(z, camera, n_total, settings).log().unsqueeze(1),
-        "logit_opacities": torch.full((n,), _logit(settings.initial_opacity),
-                                      device=z.device, dtype=z.dtype),
-        "colors": rgb[v, u].to(z.dtype),
-    }
-    if not settings.field.isotropic:
-        params["log_scales"] = params["log_scales"].expand(n, 3).contiguous()
-        q = torch.zeros(n, 4, device=z.device, dtype=z.dtype)
-        q[:, 0] = 1.0
-        params["quats"] = q
-    return params
+    the small initial opacity, sized for a set of n_total."""
+    scale = initial_scale_mm(depth_mm[v, u], camera, n_total, settings)
+    return pixel_gaussians(v, u, rgb, depth_mm, camera, world_to_camera, scale,
+                           settings.initial_opacity, isotropic=settings.field.isotropic)
 
 
 def init_transient_set(position: int, rgb: torch.Tensor, depth_mm: torch.Tensor,
@@ -221,5 +194,4 @@ def recycle(ts: TransientSet, camera: Camera, rgb: torch.Tensor, depth_mm: torch
         for name in f.params:
             values[name].append(fresh[name].to(f.dtype))
     reset_gaussians(f, inactive, {name: torch.cat(vals) for name, vals in values.items()})
-    ts.recycled += k
     return k

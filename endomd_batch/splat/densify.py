@@ -60,6 +60,35 @@ def densify_mask(depth_mm: torch.Tensor, settings: DensifySettings,
     return valid & (empty | behind)
 
 
+def pixel_gaussians(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
+                    camera: Camera, world_to_camera: torch.Tensor, scale_mm: torch.Tensor,
+                    opacity: float, *, isotropic: bool = True) -> dict[str, torch.Tensor]:
+    """Gaussian parameters (world frame) at pixels (v, u), back-projected at their depth,
+    T^{-1}(D(u) K^{-1} ū), with the pixels' colours, one-sigma sizes `scale_mm` (n,) and one
+    opacity. Shared by the static densification and the transient sets (Eq. 8)."""
+    dt = depth_mm.dtype if depth_mm.is_floating_point() else torch.float32
+    n = v.numel()
+    z = depth_mm.detach()[v, u].to(dt)
+    x = (u.to(dt) - camera.cx) / camera.fx * z
+    y = (v.to(dt) - camera.cy) / camera.fy * z
+    p_cam = torch.stack([x, y, z], dim=1)
+    w2c = world_to_camera.detach().to(device=z.device, dtype=dt)
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    log_s = scale_mm.to(dt).log().unsqueeze(1)
+    params = {
+        "means": (p_cam - t) @ R,  # R^T (p - t), row vectors
+        "log_scales": log_s if isotropic else log_s.expand(n, 3).contiguous(),
+        "logit_opacities": torch.full((n,), math.log(opacity / (1.0 - opacity)),
+                                      device=z.device, dtype=dt),
+        "colors": rgb.detach()[v, u].to(dt),
+    }
+    if not isotropic:
+        q = torch.zeros(n, 4, device=z.device, dtype=dt)
+        q[:, 0] = 1.0
+        params["quats"] = q
+    return params
+
+
 def gaussians_from_pixels(mask: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
                           camera: Camera, world_to_camera: torch.Tensor,
                           settings: DensifySettings, *, isotropic: bool = True
@@ -67,35 +96,15 @@ def gaussians_from_pixels(mask: torch.Tensor, rgb: torch.Tensor, depth_mm: torch
     """New Gaussian parameters (world frame) back-projected from the pixels in `mask`."""
     _check_frame(rgb, depth_mm, camera)
     check_world_to_camera(world_to_camera)
-    dev, dt = depth_mm.device, depth_mm.dtype if depth_mm.is_floating_point() else torch.float32
     v, u = mask.nonzero(as_tuple=True)  # row-major: deterministic
     n = v.numel()
     if n > settings.max_new_gaussians:
-        pick = torch.linspace(0, n - 1, settings.max_new_gaussians, device=dev).round().long()
+        pick = torch.linspace(0, n - 1, settings.max_new_gaussians, device=v.device).round().long()
         v, u = v[pick], u[pick]
-        n = v.numel()
-    z = depth_mm.detach()[v, u].to(dt)
-    x = (u.to(dt) - camera.cx) / camera.fx * z
-    y = (v.to(dt) - camera.cy) / camera.fy * z
-    p_cam = torch.stack([x, y, z], dim=1)
-    w2c = world_to_camera.detach().to(device=dev, dtype=dt)
-    R, t = w2c[:3, :3], w2c[:3, 3]
-    means = (p_cam - t) @ R  # R^T (p - t), row vectors
+    z = depth_mm.detach()[v, u]
     scale = settings.scale_factor * settings.pixel_stride_px * z / camera.focal_mean
-    log_s = scale.log().unsqueeze(1)
-    params = {
-        "means": means,
-        "log_scales": log_s if isotropic else log_s.expand(n, 3).contiguous(),
-        "logit_opacities": torch.full((n,), math.log(settings.initial_opacity
-                                                     / (1.0 - settings.initial_opacity)),
-                                      device=dev, dtype=dt),
-        "colors": rgb.detach()[v, u].to(dt),
-    }
-    if not isotropic:
-        q = torch.zeros(n, 4, device=dev, dtype=dt)
-        q[:, 0] = 1.0
-        params["quats"] = q
-    return params
+    return pixel_gaussians(v, u, rgb, depth_mm, camera, world_to_camera, scale,
+                           settings.initial_opacity, isotropic=isotropic)
 
 
 def densify_from_frame(field: GaussianField, rgb: torch.Tensor, depth_mm: torch.Tensor,

@@ -14,6 +14,7 @@ import torch
 
 from endomd_batch.errors import ConfigError, InputError
 from endomd_batch.splat.camera import Camera
+from endomd_batch.splat.field import Gaussians
 from endomd_batch.splat.project import check_world_to_camera, project
 from endomd_batch.splat.settings import RenderSettings
 
@@ -102,8 +103,6 @@ def lit(gaussians, world_to_camera: torch.Tensor, settings: RenderSettings):
     RenderSettings.light_falloff_exponent); unchanged when the falloff is off."""
     if settings.light_falloff_exponent == 0.0:
         return gaussians
-    from endomd_batch.splat.field import Gaussians
-
     w2c = world_to_camera.to(gaussians.means)
     dist = (gaussians.means @ w2c[:3, :3].T + w2c[:3, 3]).norm(dim=1)
     colors = gaussians.colors * light_scale(dist, settings).unsqueeze(1)
