@@ -29,7 +29,13 @@ from endomd_batch.slam.transient import (
 )
 from endomd_batch.splat import Camera, GaussianField, render
 from endomd_batch.splat.densify import densify_from_frame, prune
-from endomd_batch.splat.render import FieldRender, RenderResult, light_scale, render_field
+from endomd_batch.splat.render import (
+    FieldRender,
+    RenderResult,
+    light_scale,
+    render_field,
+    shading,
+)
 
 
 @dataclass
@@ -185,10 +191,11 @@ class StaticMapper:
         return ts
 
     def _albedo(self, view: MapView) -> torch.Tensor:
-        """The frame's colours divided by the light falloff at each pixel's distance, so that new
-        static Gaussians render back to the observed colours (identity when the falloff is off)."""
+        """The frame's colours divided by the light's falloff at each pixel's distance and by its
+        Lambert factor on the observed surface, so that new static Gaussians render back to the
+        observed colours (identity when both are off)."""
         r = self.cfg.render
-        if r.light_falloff_exponent == 0.0:
+        if r.light_falloff_exponent == 0.0 and r.light_cosine_exponent == 0.0:
             return view.rgb
         cam = self.camera
         h, w = view.depth.shape
@@ -196,6 +203,8 @@ class StaticMapper:
                               torch.arange(w, device=view.depth.device), indexing="ij")
         ray = torch.sqrt(((u - cam.cx) / cam.fx) ** 2 + ((v - cam.cy) / cam.fy) ** 2 + 1.0)
         scale = light_scale(view.depth * ray, r)
+        if r.light_cosine_exponent != 0.0:
+            scale = scale * shading(view.depth, cam, r)
         return view.rgb / scale.unsqueeze(-1)
 
     def _maybe_recycle(self, ts: TransientSet, view: MapView, pred_rgb: torch.Tensor) -> int:

@@ -98,6 +98,36 @@ def light_scale(dist_mm: torch.Tensor, settings: RenderSettings) -> torch.Tensor
     return (settings.light_reference_mm / d) ** settings.light_falloff_exponent
 
 
+def incidence_cosine(depth_z: torch.Tensor, camera: Camera, step_px: int = 2) -> torch.Tensor:
+    """(H, W) |cos θ| between each pixel's viewing ray and the normal of the surface in a z-depth
+    map (mm, 0 = none); the normal from central differences `step_px` apart (a wider stencil than
+    one pixel, so the splats' small depth bumps do not read as tilted surfaces). 1 where the
+    pixel or one of its four neighbours has no depth: no shading is known there."""
+    z = depth_z.detach()
+    h, w = z.shape
+    s = int(step_px)
+    v, u = torch.meshgrid(torch.arange(h, device=z.device, dtype=z.dtype),
+                          torch.arange(w, device=z.device, dtype=z.dtype), indexing="ij")
+    p = torch.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], -1)
+    pad = torch.nn.functional.pad(p.permute(2, 0, 1).unsqueeze(0), (s, s, s, s),
+                                  mode="replicate")[0].permute(1, 2, 0)
+    zp = torch.nn.functional.pad(z[None, None], (s, s, s, s))[0, 0]  # 0 outside: no neighbour
+    du = pad[s:s + h, 2 * s:] - pad[s:s + h, :w]
+    dv = pad[2 * s:, s:s + w] - pad[:h, s:s + w]
+    n = torch.linalg.cross(du, dv, dim=-1)
+    cos = (n * p).sum(-1).abs() / (n.norm(dim=-1) * p.norm(dim=-1)).clamp_min(1e-12)
+    known = (z > 0) & (zp[s:s + h, 2 * s:] > 0) & (zp[s:s + h, :w] > 0) \
+        & (zp[2 * s:, s:s + w] > 0) & (zp[:h, s:s + w] > 0)
+    return torch.where(known, cos.clamp(0.0, 1.0), torch.ones_like(cos))
+
+
+def shading(depth_z: torch.Tensor, camera: Camera, settings: RenderSettings) -> torch.Tensor:
+    """(H, W) Lambert factor max(cos θ, light_cosine_min)^light_cosine_exponent of the light at
+    the camera for a z-depth map (see RenderSettings.light_cosine_exponent); no gradient."""
+    cos = incidence_cosine(depth_z, camera)
+    return cos.clamp_min(settings.light_cosine_min) ** settings.light_cosine_exponent
+
+
 def lit(gaussians, world_to_camera: torch.Tensor, settings: RenderSettings):
     """The static field as the camera's light shows it from this pose (see
     RenderSettings.light_falloff_exponent); unchanged when the falloff is off."""
@@ -134,6 +164,8 @@ def render(fields, camera: Camera, world_to_camera: torch.Tensor | Sequence[torc
 
     static = render_field(lit(fields[0], poses[0], settings), camera, poses[0], settings)
     rgb_s = static.rgb
+    if settings.light_cosine_exponent != 0.0:
+        rgb_s = rgb_s * shading(static.depth, camera, settings).unsqueeze(-1)
     if any(settings.background_rgb):
         bg = torch.tensor(settings.background_rgb, dtype=rgb_s.dtype, device=rgb_s.device)
         rgb_s = rgb_s + (1.0 - static.alpha).unsqueeze(-1) * bg

@@ -89,6 +89,21 @@ class RenderSettings(BaseModel):
     light_reference_mm: float = Field(
         20.0, gt=0.0, description="Distance at which stored static colours are rendered as is."
     )
+    light_cosine_exponent: float = Field(
+        0.0, ge=0.0, le=4.0,
+        description="Lambert's law for the light at the camera: irradiance is cos(θ)/d^2, θ the "
+        "angle between the pixel's ray and the surface normal, so the static render is also "
+        "multiplied by max(cos θ, light_cosine_min)^exponent, the normals taken from the static "
+        "render's own depth (deferred shading; no gradient reaches the geometry through it). "
+        "0: off (the default and every shipped config: across occlusion edges the expected "
+        "depth ramps and shades as a grazing surface, drawing dark outlines at fold "
+        "silhouettes). With light_falloff_exponent k for 1/d^2, the consistent value is k/2.",
+    )
+    light_cosine_min: float = Field(
+        0.1, gt=0.0, le=1.0,
+        description="Floor of cos θ in the shading: at grazing incidence, at depth edges and on "
+        "noisy normals, light scattered by the surrounding wall still reaches the surface.",
+    )
     background_rgb: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0),
         description="Colour behind the static field: rgb += (1 - alpha_static) * background.",
