@@ -67,6 +67,9 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/endomd-ablation"))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
+    ap.add_argument("--depth-corruption", action="store_true",
+                    help="generate the sequences with lens artefacts in the depth too (debris "
+                    "on the lens, drops at the refracted depth): the case that makes floaters")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     data = args.work / "data"
@@ -78,7 +81,7 @@ def main() -> int:
         if not (data / name).is_dir():
             spec = SynthSpec(name=name, frames=args.frames, seed=100 + s, flush_count=1,
                              flush_frames=max(4, args.frames // 10), drop_count=4 + s % 3,
-                             debris_count=2 + s % 2)
+                             debris_count=2 + s % 2, depth_corruption=args.depth_corruption)
             generate_sequence(data, spec)
         base = load_config(args.config, list(args.overrides))
         store_path = args.work / f"{name}.h5"
@@ -110,8 +113,9 @@ def main() -> int:
             console.print(f"{name} memory={memory} decomposition={decomposition}: "
                           + ", ".join(f"{k}={v:.3f}" for k, v in row.items()
                                       if isinstance(v, float)))
+    depth = ", lens artefacts in the depth" if args.depth_corruption else ""
     table = Table(title=f"Ablation (Table 2): {args.sequences} synthetic sequences × "
-                        f"{args.frames} frames, {args.config.name}, means over sequences")
+                        f"{args.frames} frames{depth}, {args.config.name}, means over sequences")
     cols = [("psnr", "PSNR dB"), ("ssim", "SSIM"), ("clean_psnr", "static-vs-clean PSNR"),
             ("clean_ssim", "static-vs-clean SSIM"), ("depth_rmse", "depth RMSE mm"),
             ("ate", "ATE mm"), ("iou", "mask IoU (no flush)"), ("floaters", "floaters >2 mm"),
