@@ -13,3 +13,4 @@ densify:
   pixel_stride_px: 2     # one new Gaussian per 2×2 pixels: ~4× fewer Gaussians to render
 render:
   light_falloff_exponent: 0.9   # the scope's light is at the camera (not in the paper; +5 dB static-vs-clean PSNR on the ablation sequences)
+  light_cosine_exponent: 0.45   # ... and lights the wall by Lambert's cos θ (irradiance cos θ / d²: half the falloff's exponent)

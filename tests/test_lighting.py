@@ -10,7 +10,7 @@ import torch
 from endomd_batch.config import load_config
 from endomd_batch.slam.mapper import MapView, StaticMapper
 from endomd_batch.splat import Camera, GaussianField, render
-from endomd_batch.splat.render import incidence_cosine, shading
+from endomd_batch.splat.render import depth_normals
 from endomd_batch.splat.settings import RenderSettings
 
 
@@ -74,60 +74,55 @@ def _plane_depth(w: int, h: int, cam: Camera, normal: np.ndarray, d: float) -> n
     return d / (rays @ normal)  # X = z·ray on the plane: z = d / (n·ray)
 
 
-def test_incidence_cosine_of_a_tilted_plane(one_torch_thread):
+def test_depth_normals_of_a_tilted_plane(one_torch_thread):
     w, h = 60, 50
     cam = Camera(w, h, 45.0, 45.0, 29.5, 24.5)
     n = np.array([0.5, -0.3, -1.0])
-    n /= np.linalg.norm(n)
+    n /= np.linalg.norm(n)  # facing the camera (n·X < 0 on the plane)
     z = _plane_depth(w, h, cam, n, -20.0)
     assert (z > 0).all()
-    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = np.stack([(uu - cam.cx) / cam.fx, (vv - cam.cy) / cam.fy, np.ones_like(uu)], -1)
-    truth = np.abs(rays @ n) / np.linalg.norm(rays, axis=-1)
-    got = incidence_cosine(torch.from_numpy(z).float(), cam).numpy()
-    inner = (slice(2, -2), slice(2, -2))  # the stencil reaches 2 px
-    np.testing.assert_allclose(got[inner], truth[inner], atol=2e-4)
-    assert truth.min() < 0.75 < truth.max()  # the test spans a real range of angles
+    got = depth_normals(torch.from_numpy(z).float(), cam).numpy()
+    np.testing.assert_allclose(got.reshape(-1, 3), np.broadcast_to(n, (w * h, 3)), atol=1e-4)
 
 
-def test_incidence_cosine_is_one_without_depth_and_shading_is_floored(one_torch_thread):
+def test_depth_normals_keep_to_one_side_of_an_occlusion_edge(one_torch_thread):
     w, h = 40, 30
     cam = Camera(w, h, 30.0, 30.0, 19.5, 14.5)
-    n = np.array([0.99, 0.0, -0.14])  # nearly edge-on: cos ≈ 0.1 or less
-    z = torch.from_numpy(_plane_depth(w, h, cam, n / np.linalg.norm(n), -5.0)).float().abs()
-    z[10:14, 10:14] = 0.0
-    cos = incidence_cosine(z, cam)
-    assert torch.all(cos[9:15, 9:15][z[9:15, 9:15] == 0] == 1.0)
-    assert float(cos[10, 8]) == 1.0  # a neighbour 2 px away has no depth
-    s = RenderSettings(light_cosine_exponent=0.5, light_cosine_min=0.2)
-    f = shading(z, cam, s)
-    known = cos < 1.0
-    assert float(cos[known].min()) < 0.2
-    assert torch.allclose(f[known], cos[known].clamp_min(0.2) ** 0.5)
+    z = torch.full((h, w), 20.0)
+    z[:, 20:] = 30.0  # a frontal fold in front of a frontal wall
+    z[5:8, 5:8] = 0.0  # a hole
+    n = depth_normals(z, cam, min_cos=0.1)
+    front = torch.tensor([0.0, 0.0, -1.0])
+    # the pixels beside the step take the flat side: no tilt on either side of the silhouette
+    for u in (18, 19, 20, 21):
+        assert torch.allclose(n[15, u], front, atol=1e-5), u
+    assert torch.all(n[5:8, 5:8] == 0)  # no depth, no normal
+    # a wall steeper than min_cos gets no normal either
+    uu = torch.arange(w, dtype=torch.float32).expand(h, w)
+    ramp = 10.0 + 2.0 * uu  # a steep wall
+    n0 = depth_normals(ramp, cam, min_cos=0.0)
+    ray = torch.tensor([(20 - cam.cx) / cam.fx, (15 - cam.cy) / cam.fy, 1.0])
+    c0 = float((n0[15, 20] @ ray).abs() / ray.norm())
+    assert 0.05 < c0 < 0.95
+    assert float(depth_normals(ramp, cam, min_cos=c0 - 0.02)[15, 20].norm()) == pytest.approx(1.0)
+    assert float(depth_normals(ramp, cam, min_cos=c0 + 0.02)[15, 20].norm()) == 0.0
 
 
-def test_render_shades_the_static_field_only(one_torch_thread):
-    """The cosine multiplies the static render; the transient field composites unshaded."""
-    w, h = 32, 24
-    cam = Camera(w, h, 28.0, 28.0, 15.5, 11.5)
-    vv, uu = np.mgrid[0:h:2, 0:w:2]
-    n = np.array([0.6, 0.0, -1.0]) / np.linalg.norm([0.6, 0.0, -1.0])
-    z = _plane_depth(w, h, cam, n, -15.0)[::2, ::2]
-    x = (uu - cam.cx) / cam.fx * z
-    y = (vv - cam.cy) / cam.fy * z
-    means = torch.tensor(np.stack([x, y, z], -1).reshape(-1, 3), dtype=torch.float32)
-    k = means.shape[0]
-    wall = GaussianField.from_tensors(
-        means=means, log_scales=torch.full((k, 1), float(np.log(1.2 * z.mean() / cam.fx))),
-        logit_opacities=torch.full((k,), 4.0), colors=torch.full((k, 3), 0.5))
+@pytest.mark.parametrize("tilt_deg", [0.0, 40.0, 70.0])
+def test_a_gaussian_with_a_normal_renders_times_its_cosine(tilt_deg, one_torch_thread):
+    cam = Camera(33, 33, 30.0, 30.0, 16.0, 16.0)
+    s = RenderSettings(light_cosine_exponent=0.5, light_cosine_min=0.1)
+    t = np.radians(tilt_deg)
+    g = _one_gaussian(20.0)
+    shaded = GaussianField.from_tensors(
+        means=g.means.detach(), log_scales=g.log_scales.detach(),
+        logit_opacities=g.logit_opacities.detach(), colors=g.colors.detach(),
+        normals=torch.tensor([[np.sin(t), 0.0, -np.cos(t)]], dtype=torch.float32))
     w2c = torch.eye(4)
-    plain = render(wall, cam, w2c, RenderSettings())
-    s = RenderSettings(light_cosine_exponent=1.0)
-    shaded = render(wall, cam, w2c, s)
-    expect = plain.static_rgb * shading(plain.depth, cam, s).unsqueeze(-1)
-    assert torch.allclose(shaded.static_rgb, expect, atol=1e-6)
-    inner = shaded.static_rgb[6:-6, 6:-6]
-    darker = (plain.static_rgb[6:-6, 6:-6] - inner).detach()
-    assert float(darker.min()) > 0.0 and float(darker.mean()) > 0.05  # a tilted wall is darker
-    both = render([wall, wall], cam, [w2c, w2c], s)
-    assert torch.allclose(both.transient.rgb, plain.static.rgb, atol=1e-6)
+    ref = render(g, cam, w2c, s).rgb[16, 16]  # no normals: unshaded
+    got = render(shaded, cam, w2c, s).rgb[16, 16]
+    assert torch.allclose(got / ref, torch.full((3,), float(np.cos(t)) ** 0.5), rtol=1e-4)
+    # the cosine reaches no parameter of the geometry or the normal
+    shaded.zero_grad()
+    render(shaded, cam, w2c, s).rgb.sum().backward()
+    assert shaded.normals.grad is None

@@ -32,9 +32,10 @@ from endomd_batch.splat.densify import densify_from_frame, prune
 from endomd_batch.splat.render import (
     FieldRender,
     RenderResult,
+    depth_normals,
+    lambert,
     light_scale,
     render_field,
-    shading,
 )
 
 
@@ -109,7 +110,9 @@ class StaticMapper:
         self.camera = camera
         self.device = device
         self.rng = rng
-        self.field = GaussianField.empty(cfg.field, device=device)
+        # per-Gaussian normals only when the render shades with them (Lambert's cosine)
+        self.field = GaussianField.empty(cfg.field, device=device,
+                                         normals=cfg.render.light_cosine_exponent > 0)
         self.transients: dict[int, TransientSet] = {}
         self.last_transient: TransientSet | None = None  # the previous processed frame's set
         self.last_gated = True  # whether that frame was mapped (gate open) or fitted alone
@@ -190,21 +193,29 @@ class StaticMapper:
         self.last_transient = ts
         return ts
 
-    def _albedo(self, view: MapView) -> torch.Tensor:
-        """The frame's colours divided by the light's falloff at each pixel's distance and by its
-        Lambert factor on the observed surface, so that new static Gaussians render back to the
-        observed colours (identity when both are off)."""
+    def _normals(self, view: MapView) -> torch.Tensor | None:
+        """The frame's camera-frame surface normals from its depth, when the field stores them."""
+        if self.field.normals is None:
+            return None
+        return depth_normals(view.depth, self.camera, min_cos=self.cfg.render.light_cosine_min)
+
+    def _albedo(self, view: MapView, normals_cam: torch.Tensor | None) -> torch.Tensor:
+        """The frame's colours divided by the light's falloff at each pixel's distance and, with
+        normals, by its Lambert factor, so that new static Gaussians render back to the observed
+        colours (identity when both are off)."""
         r = self.cfg.render
-        if r.light_falloff_exponent == 0.0 and r.light_cosine_exponent == 0.0:
+        if r.light_falloff_exponent == 0.0 and normals_cam is None:
             return view.rgb
         cam = self.camera
         h, w = view.depth.shape
         v, u = torch.meshgrid(torch.arange(h, device=view.depth.device),
                               torch.arange(w, device=view.depth.device), indexing="ij")
-        ray = torch.sqrt(((u - cam.cx) / cam.fx) ** 2 + ((v - cam.cy) / cam.fy) ** 2 + 1.0)
+        x, y = (u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy
+        ray = torch.sqrt(x ** 2 + y ** 2 + 1.0)
         scale = light_scale(view.depth * ray, r)
-        if r.light_cosine_exponent != 0.0:
-            scale = scale * shading(view.depth, cam, r)
+        if normals_cam is not None and r.light_cosine_exponent != 0.0:
+            points = torch.stack([x, y, torch.ones_like(x)], -1) * view.depth.unsqueeze(-1)
+            scale = scale * lambert(normals_cam, points, r)
         return view.rgb / scale.unsqueeze(-1)
 
     def _maybe_recycle(self, ts: TransientSet, view: MapView, pred_rgb: torch.Tensor) -> int:
@@ -217,9 +228,10 @@ class StaticMapper:
     def map_frame(self, view: MapView, window: list[MapView]) -> MapStats:
         c = self.cfg
         before = self.render(view.world_to_camera) if len(self.field) else None
+        normals = self._normals(view)
         added = densify_from_frame(
-            self.field, self._albedo(view), view.depth, self.camera, view.world_to_camera,
-            c.densify, render=before.static if before is not None else None,
+            self.field, self._albedo(view, normals), view.depth, self.camera, view.world_to_camera,
+            c.densify, render=before.static if before is not None else None, normals_cam=normals,
         )
         self._new_transient_set(view, gated=True)
         loss_val, recycled = float("nan"), 0

@@ -62,10 +62,13 @@ def densify_mask(depth_mm: torch.Tensor, settings: DensifySettings,
 
 def pixel_gaussians(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
                     camera: Camera, world_to_camera: torch.Tensor, scale_mm: torch.Tensor,
-                    opacity: float, *, isotropic: bool = True) -> dict[str, torch.Tensor]:
+                    opacity: float, *, isotropic: bool = True,
+                    normals_cam: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Gaussian parameters (world frame) at pixels (v, u), back-projected at their depth,
     T^{-1}(D(u) K^{-1} ū), with the pixels' colours, one-sigma sizes `scale_mm` (n,) and one
-    opacity. Shared by the static densification and the transient sets (Eq. 8)."""
+    opacity. Shared by the static densification and the transient sets (Eq. 8). `normals_cam`:
+    (H, W, 3) camera-frame normals of the frame (render.depth_normals), stored rotated to the
+    world frame when given."""
     dt = depth_mm.dtype if depth_mm.is_floating_point() else torch.float32
     n = v.numel()
     z = depth_mm.detach()[v, u].to(dt)
@@ -86,13 +89,15 @@ def pixel_gaussians(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_m
         q = torch.zeros(n, 4, device=z.device, dtype=dt)
         q[:, 0] = 1.0
         params["quats"] = q
+    if normals_cam is not None:
+        params["normals"] = normals_cam.detach()[v, u].to(dt) @ R  # world: Rᵀ n
     return params
 
 
 def gaussians_from_pixels(mask: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
                           camera: Camera, world_to_camera: torch.Tensor,
-                          settings: DensifySettings, *, isotropic: bool = True
-                          ) -> dict[str, torch.Tensor]:
+                          settings: DensifySettings, *, isotropic: bool = True,
+                          normals_cam: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """New Gaussian parameters (world frame) back-projected from the pixels in `mask`."""
     _check_frame(rgb, depth_mm, camera)
     check_world_to_camera(world_to_camera)
@@ -104,20 +109,27 @@ def gaussians_from_pixels(mask: torch.Tensor, rgb: torch.Tensor, depth_mm: torch
     z = depth_mm.detach()[v, u]
     scale = settings.scale_factor * settings.pixel_stride_px * z / camera.focal_mean
     return pixel_gaussians(v, u, rgb, depth_mm, camera, world_to_camera, scale,
-                           settings.initial_opacity, isotropic=isotropic)
+                           settings.initial_opacity, isotropic=isotropic, normals_cam=normals_cam)
 
 
 def densify_from_frame(field: GaussianField, rgb: torch.Tensor, depth_mm: torch.Tensor,
                        camera: Camera, world_to_camera: torch.Tensor, settings: DensifySettings,
-                       render=None) -> int:
+                       render=None, normals_cam: torch.Tensor | None = None) -> int:
     """Add Gaussians where `render` (a RenderResult/FieldRender of the static field, or None for an
-    empty map) does not explain the frame; returns how many were added."""
+    empty map) does not explain the frame; returns how many were added. A field that stores
+    normals takes them from `normals_cam` ((H, W, 3), camera frame; zero = unknown)."""
     _check_frame(rgb, depth_mm, camera)
     alpha = None if render is None else render.alpha
     rdepth = None if render is None else render.depth
     mask = densify_mask(depth_mm, settings, alpha, rdepth)
+    if field.normals is not None and normals_cam is None:
+        normals_cam = torch.zeros((*depth_mm.shape, 3), device=field.device)
+    elif field.normals is None:
+        normals_cam = None
     new = gaussians_from_pixels(mask, rgb.to(field.device), depth_mm.to(field.device), camera,
-                                world_to_camera, settings, isotropic=field.isotropic)
+                                world_to_camera, settings, isotropic=field.isotropic,
+                                normals_cam=None if normals_cam is None
+                                else normals_cam.to(field.device))
     new = {k: v.to(dtype=field.dtype) for k, v in new.items()}
     add_gaussians(field, new)
     return new["means"].shape[0]

@@ -6,6 +6,9 @@ Parameters (N Gaussians):
   quats            (N, 4)  w-first, unnormalised (anisotropic fields only)
   logit_opacities  (N,)    opacity = sigmoid(.)
   colors           (N, 3)  linear RGB, unconstrained (no spherical harmonics, as the paper)
+  normals          (N, 3)  optional: unit surface normal, world frame, from the depth the Gaussian
+                           was created from (for Lambert shading); never optimised (lr 0, and the
+                           renderer reads it detached); zero = unknown
 
 The operations at the bottom (add, remove, duplicate, reset) edit the parameter tensors and the
 optimiser's moment tensors in one place, so the two never fall out of step (the pattern of gsplat's
@@ -40,16 +43,17 @@ class Gaussians:
     logit_opacities: torch.Tensor
     colors: torch.Tensor
     quats: torch.Tensor | None = None
+    normals: torch.Tensor | None = None
 
 
-def param_names(isotropic: bool) -> tuple[str, ...]:
-    if isotropic:
-        return ("means", "log_scales", "logit_opacities", "colors")
-    return ("means", "log_scales", "quats", "logit_opacities", "colors")
+def param_names(isotropic: bool, normals: bool = False) -> tuple[str, ...]:
+    names = ("means", "log_scales", "logit_opacities", "colors") if isotropic else (
+        "means", "log_scales", "quats", "logit_opacities", "colors")
+    return names + ("normals",) if normals else names
 
 
 def _check_shapes(params: Mapping[str, torch.Tensor], isotropic: bool) -> int:
-    names = param_names(isotropic)
+    names = param_names(isotropic, "normals" in params)
     if set(params) != set(names):
         raise InputError(f"Gaussian parameters must be {sorted(names)}, got {sorted(params)}")
     n = params["means"].shape[0]
@@ -59,6 +63,7 @@ def _check_shapes(params: Mapping[str, torch.Tensor], isotropic: bool) -> int:
         "quats": (n, 4),
         "logit_opacities": (n,),
         "colors": (n, 3),
+        "normals": (n, 3),
     }
     for name in names:
         if tuple(params[name].shape) != want[name]:
@@ -78,12 +83,13 @@ class GaussianField:
         _check_shapes(params, self.isotropic)
         self.params: dict[str, torch.nn.Parameter] = {
             name: torch.nn.Parameter(params[name].detach().clone())
-            for name in param_names(self.isotropic)
+            for name in param_names(self.isotropic, "normals" in params)
         }
         s = self.settings
         self.optimizer = torch.optim.Adam(
             [
-                {"params": [p], "lr": getattr(s, _LR_KEY[name]), "name": name}
+                {"params": [p], "lr": getattr(s, _LR_KEY[name]) if name in _LR_KEY else 0.0,
+                 "name": name}
                 for name, p in self.params.items()
             ],
             betas=(s.adam_beta1, s.adam_beta2),
@@ -93,15 +99,17 @@ class GaussianField:
     # -- construction -------------------------------------------------------------------------
     @classmethod
     def empty(cls, settings: FieldSettings | None = None, *, device: torch.device | str = "cpu",
-              dtype: torch.dtype = torch.float32) -> GaussianField:
+              dtype: torch.dtype = torch.float32, normals: bool = False) -> GaussianField:
+        """A field with no Gaussians; `normals`: it stores a surface normal per Gaussian."""
         settings = settings if settings is not None else FieldSettings()
-        return cls(_empty_params(settings.isotropic, device, dtype), settings)
+        return cls(_empty_params(settings.isotropic, device, dtype, normals), settings)
 
     @classmethod
     def from_tensors(cls, means: torch.Tensor, log_scales: torch.Tensor,
                      logit_opacities: torch.Tensor, colors: torch.Tensor,
                      quats: torch.Tensor | None = None,
-                     settings: FieldSettings | None = None) -> GaussianField:
+                     settings: FieldSettings | None = None,
+                     normals: torch.Tensor | None = None) -> GaussianField:
         """Build a field; `quats` must be given exactly when the settings are anisotropic."""
         settings = settings if settings is not None else FieldSettings()
         params = {"means": means, "log_scales": log_scales,
@@ -112,6 +120,8 @@ class GaussianField:
             params["quats"] = quats
         elif quats is not None:
             raise InputError("an isotropic field has no quaternions")
+        if normals is not None:
+            params["normals"] = normals
         return cls(params, settings)
 
     # -- views --------------------------------------------------------------------------------
@@ -129,6 +139,10 @@ class GaussianField:
     @property
     def quats(self) -> torch.Tensor | None:
         return self.params.get("quats")
+
+    @property
+    def normals(self) -> torch.Tensor | None:
+        return self.params.get("normals")
 
     @property
     def logit_opacities(self) -> torch.Tensor:
@@ -155,7 +169,8 @@ class GaussianField:
 
     def gaussians(self) -> Gaussians:
         """The current parameters (still attached to autograd)."""
-        return Gaussians(self.means, self.log_scales, self.logit_opacities, self.colors, self.quats)
+        return Gaussians(self.means, self.log_scales, self.logit_opacities, self.colors, self.quats,
+                         self.normals)
 
     # -- optimisation -------------------------------------------------------------------------
     def zero_grad(self) -> None:
@@ -206,12 +221,14 @@ class GaussianField:
         return field
 
 
-def _empty_params(isotropic: bool, device, dtype) -> dict[str, torch.Tensor]:
+def _empty_params(isotropic: bool, device, dtype, normals: bool = False) -> dict[str, torch.Tensor]:
     z = lambda *s: torch.zeros(*s, device=device, dtype=dtype)  # noqa: E731
     p = {"means": z(0, 3), "log_scales": z(0, 1 if isotropic else 3),
          "logit_opacities": z(0), "colors": z(0, 3)}
     if not isotropic:
         p["quats"] = z(0, 4)
+    if normals:
+        p["normals"] = z(0, 3)
     return p
 
 

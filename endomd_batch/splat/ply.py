@@ -4,7 +4,8 @@ Columns (float32, binary little-endian), one row per Gaussian:
   x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 opacity scale_0 scale_1 scale_2 rot_0 rot_1 rot_2 rot_3
 with f_dc = (rgb - 0.5) / C0 (the degree-0 spherical-harmonic band, C0 = 0.28209479), opacity
 as a logit, log scales (an isotropic field writes three equal columns and the identity rotation)
-and w-first quaternions. Normals are written as zeros. Rows with a non-finite value are dropped
+and w-first quaternions. Normals are the field's per-Gaussian surface normals when it has them
+(Lambert shading), else zeros, read back as none. Rows with a non-finite value are dropped
 with a warning, on writing and on reading.
 """
 
@@ -53,6 +54,9 @@ def gaussians_to_rows(gaussians) -> np.ndarray:
     rows["opacity"] = _np64(gaussians.logit_opacities).reshape(n)
     scales = np.broadcast_to(log_scales, (n, 3))
     rows["scale_0"], rows["scale_1"], rows["scale_2"] = scales.T
+    normals = getattr(gaussians, "normals", None)
+    if normals is not None:
+        rows["nx"], rows["ny"], rows["nz"] = _np64(normals).T
     if gaussians.quats is None:
         rows["rot_0"] = 1.0
     else:
@@ -127,10 +131,16 @@ def read_ply(path: str | Path, *, isotropic: bool = False,
     def t(a):
         return torch.from_numpy(np.ascontiguousarray(a)).to(device)
 
+    normals = None
+    if all(c in cols for c in ("nx", "ny", "nz")):
+        nrm = stack("nx", "ny", "nz")
+        normals = nrm if np.any(nrm != 0) else None  # all zero: a field without normals
+
     return Gaussians(
         means=t(stack("x", "y", "z")),
         log_scales=t(scales),
         logit_opacities=t(cols["opacity"]),
         colors=t(colors),
         quats=None if isotropic else t(quats),
+        normals=None if normals is None else t(normals),
     )

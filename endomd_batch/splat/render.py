@@ -98,44 +98,69 @@ def light_scale(dist_mm: torch.Tensor, settings: RenderSettings) -> torch.Tensor
     return (settings.light_reference_mm / d) ** settings.light_falloff_exponent
 
 
-def incidence_cosine(depth_z: torch.Tensor, camera: Camera, step_px: int = 2) -> torch.Tensor:
-    """(H, W) |cos θ| between each pixel's viewing ray and the normal of the surface in a z-depth
-    map (mm, 0 = none); the normal from central differences `step_px` apart (a wider stencil than
-    one pixel, so the splats' small depth bumps do not read as tilted surfaces). 1 where the
-    pixel or one of its four neighbours has no depth: no shading is known there."""
+def depth_normals(depth_z: torch.Tensor, camera: Camera, step_px: int = 2,
+                  min_cos: float = 0.0) -> torch.Tensor:
+    """(H, W, 3) unit surface normals, camera frame, of a z-depth map (mm, 0 = none), edge-aware;
+    zero where no normal can be told.
+
+    Along each image axis the tangent is the one-sided difference `step_px` away (wider than one
+    pixel, so small depth bumps do not read as tilts) toward the side whose depth changes least:
+    at an occlusion edge that is the side on the same surface, so a fold's silhouette does not
+    tilt the wall beside it. Zero where the pixel or both neighbours along an axis have no depth,
+    and where even the flatter side gives |cos θ| < `min_cos` against the viewing ray: a surface
+    that steep is an occlusion edge, not a wall whose shading can be trusted.
+    """
     z = depth_z.detach()
     h, w = z.shape
     s = int(step_px)
     v, u = torch.meshgrid(torch.arange(h, device=z.device, dtype=z.dtype),
                           torch.arange(w, device=z.device, dtype=z.dtype), indexing="ij")
     p = torch.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], -1)
-    pad = torch.nn.functional.pad(p.permute(2, 0, 1).unsqueeze(0), (s, s, s, s),
-                                  mode="replicate")[0].permute(1, 2, 0)
-    zp = torch.nn.functional.pad(z[None, None], (s, s, s, s))[0, 0]  # 0 outside: no neighbour
-    du = pad[s:s + h, 2 * s:] - pad[s:s + h, :w]
-    dv = pad[2 * s:, s:s + w] - pad[:h, s:s + w]
-    n = torch.linalg.cross(du, dv, dim=-1)
-    cos = (n * p).sum(-1).abs() / (n.norm(dim=-1) * p.norm(dim=-1)).clamp_min(1e-12)
-    known = (z > 0) & (zp[s:s + h, 2 * s:] > 0) & (zp[s:s + h, :w] > 0) \
-        & (zp[2 * s:, s:s + w] > 0) & (zp[:h, s:s + w] > 0)
-    return torch.where(known, cos.clamp(0.0, 1.0), torch.ones_like(cos))
+    pp = torch.nn.functional.pad(p.permute(2, 0, 1).unsqueeze(0), (s, s, s, s))[0].permute(1, 2, 0)
+
+    def tangent(fwd: torch.Tensor, bwd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The one-sided difference toward the flatter known neighbour, and whether there is one."""
+        f_ok, b_ok = fwd[..., 2] > 0, bwd[..., 2] > 0
+        df, db = fwd - p, p - bwd
+        use_f = f_ok & (~b_ok | (df[..., 2].abs() <= db[..., 2].abs()))
+        return torch.where(use_f.unsqueeze(-1), df, db), f_ok | b_ok
+
+    tu, ok_u = tangent(pp[s:s + h, 2 * s:], pp[s:s + h, :w])
+    tv, ok_v = tangent(pp[2 * s:, s:s + w], pp[:h, s:s + w])
+    n = torch.linalg.cross(tu, tv, dim=-1)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    dot = (n * p).sum(-1)
+    n = torch.where((dot > 0).unsqueeze(-1), -n, n)  # facing the camera
+    cos = dot.abs() / p.norm(dim=-1).clamp_min(1e-12)
+    ok = (z > 0) & ok_u & ok_v & (cos >= min_cos) & (cos > 0)
+    return torch.where(ok.unsqueeze(-1), n, torch.zeros_like(n))
 
 
-def shading(depth_z: torch.Tensor, camera: Camera, settings: RenderSettings) -> torch.Tensor:
-    """(H, W) Lambert factor max(cos θ, light_cosine_min)^light_cosine_exponent of the light at
-    the camera for a z-depth map (see RenderSettings.light_cosine_exponent); no gradient."""
-    cos = incidence_cosine(depth_z, camera)
-    return cos.clamp_min(settings.light_cosine_min) ** settings.light_cosine_exponent
+def lambert(normals: torch.Tensor, points: torch.Tensor, settings: RenderSettings) -> torch.Tensor:
+    """(...,) factor max(cos θ, light_cosine_min)^light_cosine_exponent of a light at the origin
+    (the camera) on surfaces with unit `normals` at `points` (both camera frame, (..., 3)); 1
+    where the normal is unknown (zero). No gradient."""
+    n = normals.detach()
+    known = n.norm(dim=-1) > 0.5
+    cos = (n * points.detach()).sum(-1).abs() / points.detach().norm(dim=-1).clamp_min(1e-12)
+    f = cos.clamp(settings.light_cosine_min, 1.0) ** settings.light_cosine_exponent
+    return torch.where(known, f, torch.ones_like(f))
 
 
 def lit(gaussians, world_to_camera: torch.Tensor, settings: RenderSettings):
-    """The static field as the camera's light shows it from this pose (see
-    RenderSettings.light_falloff_exponent); unchanged when the falloff is off."""
-    if settings.light_falloff_exponent == 0.0:
+    """The static field as the camera's light shows it from this pose: colours times the falloff
+    with distance (RenderSettings.light_falloff_exponent) and, for Gaussians with normals,
+    Lambert's cosine (light_cosine_exponent); unchanged when both are off."""
+    normals = getattr(gaussians, "normals", None)
+    shade = settings.light_cosine_exponent != 0.0 and normals is not None
+    if settings.light_falloff_exponent == 0.0 and not shade:
         return gaussians
     w2c = world_to_camera.to(gaussians.means)
-    dist = (gaussians.means @ w2c[:3, :3].T + w2c[:3, 3]).norm(dim=1)
-    colors = gaussians.colors * light_scale(dist, settings).unsqueeze(1)
+    rel = gaussians.means @ w2c[:3, :3].T + w2c[:3, 3]
+    scale = light_scale(rel.norm(dim=1), settings)
+    if shade:
+        scale = scale * lambert(normals @ w2c[:3, :3].T, rel, settings)
+    colors = gaussians.colors * scale.unsqueeze(1)
     return Gaussians(gaussians.means, gaussians.log_scales, gaussians.logit_opacities, colors,
                      gaussians.quats)
 
@@ -164,8 +189,6 @@ def render(fields, camera: Camera, world_to_camera: torch.Tensor | Sequence[torc
 
     static = render_field(lit(fields[0], poses[0], settings), camera, poses[0], settings)
     rgb_s = static.rgb
-    if settings.light_cosine_exponent != 0.0:
-        rgb_s = rgb_s * shading(static.depth, camera, settings).unsqueeze(-1)
     if any(settings.background_rgb):
         bg = torch.tensor(settings.background_rgb, dtype=rgb_s.dtype, device=rgb_s.device)
         rgb_s = rgb_s + (1.0 - static.alpha).unsqueeze(-1) * bg

@@ -92,17 +92,18 @@ class RenderSettings(BaseModel):
     light_cosine_exponent: float = Field(
         0.0, ge=0.0, le=4.0,
         description="Lambert's law for the light at the camera: irradiance is cos(θ)/d^2, θ the "
-        "angle between the pixel's ray and the surface normal, so the static render is also "
-        "multiplied by max(cos θ, light_cosine_min)^exponent, the normals taken from the static "
-        "render's own depth (deferred shading; no gradient reaches the geometry through it). "
-        "0: off (the default and every shipped config: across occlusion edges the expected "
-        "depth ramps and shades as a grazing surface, drawing dark outlines at fold "
-        "silhouettes). With light_falloff_exponent k for 1/d^2, the consistent value is k/2.",
+        "angle between the ray to the light and the surface normal. With an exponent k_c > 0 the "
+        "static field stores a normal per Gaussian, taken from the observed depth it was "
+        "densified from (edge-aware; never optimised), and renders its colour times "
+        "max(cos θ, light_cosine_min)^k_c. 0: off. With light_falloff_exponent k for 1/d^2, the "
+        "consistent value is k/2.",
     )
     light_cosine_min: float = Field(
         0.1, gt=0.0, le=1.0,
-        description="Floor of cos θ in the shading: at grazing incidence, at depth edges and on "
-        "noisy normals, light scattered by the surrounding wall still reaches the surface.",
+        description="Floor of cos θ in the shading (light scattered by the surrounding wall still "
+        "reaches a grazing surface); where the observed depth implies a surface steeper than "
+        "this at densification, it is taken as an occlusion edge and the Gaussian gets no normal "
+        "(unshaded).",
     )
     background_rgb: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0),
