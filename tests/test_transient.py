@@ -260,3 +260,54 @@ def test_debris_blob_goes_to_the_transient_field_not_the_static_map(decompositio
         assert err < 0.08
     else:
         assert green > 0.0  # the baseline paints the blob into the map
+
+
+def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(camera,
+                                                                            one_torch_thread):
+    """decomposition.occlusion_aware_static: the depth under a covering transient is the
+    artefact's, so it neither pulls the static depth nor seeds static Gaussians."""
+    from endomd_batch.splat.render import FieldRender, RenderResult
+
+    on = _cfg("decomposition.occlusion_aware_static=true")
+    off = _cfg()
+    v = view(0)
+    h, w = v.depth.shape
+    near = v.depth.clone()
+    disc = torch.from_numpy(blob_mask())
+    near[disc] = 2.0  # something on the lens
+    v_near = MapView(v.rgb, near, v.valid, v.world_to_camera, 0)
+    alpha_t = disc.float()
+    tr = FieldRender(rgb=torch.zeros(h, w, 3), depth=torch.zeros(h, w), depth_sum=torch.zeros(h, w),
+                     alpha=alpha_t, visible=torch.zeros(0, dtype=torch.bool))
+    out = RenderResult(rgb=v.rgb, depth=v.depth, alpha=torch.ones(h, w), static_rgb=v.rgb,
+                       static=tr, transient=tr)
+    # static depth = the wall everywhere; the covered pixels' observation says 2 mm
+    d_off = float(mapping_loss(out, v_near, off)) - float(mapping_loss(out, v, off))
+    d_on = float(mapping_loss(out, v_near, on)) - float(mapping_loss(out, v, on))
+    assert d_off == pytest.approx((PLANE_Z - 2.0) * float(disc.float().mean()), rel=1e-4)
+    assert d_on == pytest.approx(0.0, abs=1e-6)
+
+    # densification: a carried set that covers the disc keeps static Gaussians out of it
+    mapper = StaticMapper(on, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper.map_frame(view(0), [])
+    n0 = len(mapper.field)
+    ts = mapper.last_transient
+    with torch.no_grad():  # opaque on the left of the view, gone on the right
+        x_cam = (ts.field.means @ ts.world_to_camera[:3, :3].T + ts.world_to_camera[:3, 3])[:, 0]
+        ts.field.params["logit_opacities"].copy_(torch.where(x_cam < 0, 8.0, -20.0))
+    covered = ts.render(camera, on.render).alpha >= 0.5
+    assert 0.3 < float(covered.float().mean()) < 0.7
+    v1 = view(1)
+    band = v1.depth.clone()
+    band[20:44] = PLANE_Z - 10.0  # a nearer surface across the view: densify wants all of it
+    far = MapView(v1.rgb, band, v1.valid, v1.world_to_camera, 1)
+    stats = mapper.map_frame(far, [])
+    # the carried set keeps its pixels (camera-attached): only the uncovered ones get Gaussians
+    new = mapper.field.means.detach()[n0:]
+    pc = new @ far.world_to_camera[:3, :3].T + far.world_to_camera[:3, 3]
+    u = (pc[:, 0] / pc[:, 2] * camera.fx + camera.cx).round().long().clamp(0, w - 1)
+    v_px = (pc[:, 1] / pc[:, 2] * camera.fy + camera.cy).round().long().clamp(0, h - 1)
+    assert stats.added > 0 and not bool(covered[v_px, u].any())
+    plain = StaticMapper(off, camera, torch.device("cpu"), np.random.default_rng(0))
+    plain.map_frame(view(0), [])
+    assert plain.map_frame(far, []).added > 1.5 * stats.added

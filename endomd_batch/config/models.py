@@ -298,6 +298,13 @@ class DecompositionSettings(Section):
         description="Warm-start a frame's transient set from the previous frame's, in camera "
         "coordinates (lens artefacts move with the camera); off: every set starts from Eq. 8.",
     )
+    occlusion_aware_static: bool = Field(
+        False,
+        description="Read Eq. 6 as occlusion for the depth too: where the transient field covers "
+        "a pixel, its observed depth is the artefact's, so the static depth term is weighted by "
+        "(1 − α^t) (detached) and no static Gaussian is densified where the frame's carried α^t "
+        "≥ 0.5. Off: Eq. 7 as written (the depth term at every valid pixel).",
+    )
     transient_only_iterations: int | None = Field(
         None, ge=0,
         description="Transient-only fitting steps on a gate-closed frame (static frozen); "

@@ -81,10 +81,13 @@ def mapping_loss(out: RenderResult, view: MapView, cfg: EndoMDConfig) -> torch.T
     m = view.valid
     n = m.sum().clamp_min(1)
     l_rgb = (out.rgb - view.rgb).abs().sum(-1)[m].sum() / (3 * n)
-    l_d = (out.depth - view.depth).abs()[m].sum() / n
+    err_d = (out.depth - view.depth).abs()
+    d = cfg.decomposition
+    if out.transient is not None and d.occlusion_aware_static:
+        err_d = err_d * (1.0 - out.transient.alpha.detach())  # the static is hidden there
+    l_d = err_d[m].sum() / n
     loss = cfg.mapping.lambda_rgb * l_rgb + cfg.mapping.lambda_depth * l_d
     if out.transient is not None:
-        d = cfg.decomposition
         loss = (loss + d.w_transient * out.transient.alpha[m].sum() / n
                 + d.w_background * (1.0 - out.alpha[m]).sum() / n)
     return loss
@@ -229,11 +232,20 @@ class StaticMapper:
         c = self.cfg
         before = self.render(view.world_to_camera) if len(self.field) else None
         normals = self._normals(view)
+        occluding = self.decomposition and c.decomposition.occlusion_aware_static
+        depth = view.depth
+        if occluding:  # the frame's set first: no static Gaussian where it covers the view
+            ts = self._new_transient_set(view, gated=True)
+            if ts is not None:
+                with torch.no_grad():
+                    covered = ts.render(self.camera, c.render).alpha >= 0.5
+                depth = torch.where(covered, torch.zeros_like(depth), depth)
         added = densify_from_frame(
-            self.field, self._albedo(view, normals), view.depth, self.camera, view.world_to_camera,
+            self.field, self._albedo(view, normals), depth, self.camera, view.world_to_camera,
             c.densify, render=before.static if before is not None else None, normals_cam=normals,
         )
-        self._new_transient_set(view, gated=True)
+        if not occluding:
+            self._new_transient_set(view, gated=True)
         loss_val, recycled = float("nan"), 0
         for _ in range(c.mapping.iterations):
             use_current = not window or self.rng.random() < c.mapping.current_frame_fraction
