@@ -23,7 +23,9 @@ from endomd_batch.splat.ply import read_ply
 pytestmark = pytest.mark.slow
 OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=torch",
              "densify.pixel_stride_px=2", "decomposition.transient_per_frame=60",
-             "checkpoint.every_frames=4"]
+             "checkpoint.every_frames=4",
+             # the camera's light: per-Gaussian normals travel through the checkpoints too
+             "render.light_falloff_exponent=0.9", "render.light_cosine_exponent=0.45"]
 
 
 class Interrupt(Exception):
