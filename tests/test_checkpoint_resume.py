@@ -67,6 +67,7 @@ def _assert_same_outputs(a: Path, b: Path) -> None:
     assert np.abs(pa[:, :3, 3] - pb[:, :3, 3]).max() <= 1e-6  # mm
     ga, gb = read_ply(a / "static_gaussians.ply"), read_ply(b / "static_gaussians.ply")
     assert torch.equal(ga.means, gb.means) and torch.equal(ga.colors, gb.colors)
+    assert ga.normals is not None and torch.equal(ga.normals, gb.normals)  # the light is on
     ia, aa, ca = read_transient_renders(a / RENDERS_NAME)
     ib, ab, cb = read_transient_renders(b / RENDERS_NAME)
     assert np.array_equal(ia, ib) and np.array_equal(aa, ab) and np.array_equal(ca, cb)

@@ -60,8 +60,8 @@ def test_new_static_gaussians_render_back_to_the_observed_colours(one_torch_thre
             # stored colours are albedo: darker than observed where the wall is near
             assert float(stored.max()) != pytest.approx(float(view.rgb.max()), abs=1e-3)
     assert torch.allclose(out[0.9, 0.0], out[0.0, 0.0], atol=2e-3)
-    # with the cosine the render's own depth gives the shading back, away from the frame's edge
-    # (no normal within 2 px of it, and splats from there overlap the next pixels)
+    # with the cosine each new Gaussian's factor is divided out again, away from the frame's
+    # edge (whose splats are cut off there and overlap fewer neighbours)
     inner = (slice(6, -6), slice(6, -6))
     # (splat depth is up to 0.5 mm off the wall: 0.005 here; without the division 0.03)
     assert torch.allclose(out[0.9, 0.45][inner], out[0.0, 0.0][inner], atol=8e-3)
@@ -122,7 +122,44 @@ def test_a_gaussian_with_a_normal_renders_times_its_cosine(tilt_deg, one_torch_t
     ref = render(g, cam, w2c, s).rgb[16, 16]  # no normals: unshaded
     got = render(shaded, cam, w2c, s).rgb[16, 16]
     assert torch.allclose(got / ref, torch.full((3,), float(np.cos(t)) ** 0.5), rtol=1e-4)
-    # the cosine reaches no parameter of the geometry or the normal
+    # the normal is data, not a parameter: no gradient reaches it
     shaded.zero_grad()
     render(shaded, cam, w2c, s).rgb.sum().backward()
-    assert shaded.normals.grad is None
+    assert not shaded.normals.requires_grad and shaded.normals.grad is None
+    assert shaded.colors.grad is not None
+
+
+def test_densified_normals_are_the_world_normal_at_any_pose(one_torch_thread):
+    """A tilted wall seen from a rotated, shifted camera: the stored normals are the wall's
+    world normal, and the render at another pose shades each Gaussian by its true cosine."""
+    from endomd_batch.geometry.se3 import exp_so3
+    from endomd_batch.splat.render import lambert, lit
+
+    w, h, f = 48, 40, 40.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    cam = Camera.from_K(K, w, h)
+    rng = np.random.default_rng(3)
+    R_c2w = exp_so3(rng.standard_normal(3) * 0.3)
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = R_c2w, [3.0, -2.0, 5.0]
+    n_cam = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
+    z = _plane_depth(w, h, cam, n_cam, -20.0).astype(np.float32)
+    cfg = load_config(None, ["device=cpu", "render.backend=torch", "mapping.iterations=0",
+                             "render.light_cosine_exponent=0.45", "densify.pixel_stride_px=1"])
+    mapper = StaticMapper(cfg, cam, torch.device("cpu"), np.random.default_rng(0))
+    view = MapView.from_numpy(np.full((h, w, 3), 128, np.uint8), z, np.ones((h, w), bool), c2w,
+                              torch.device("cpu"), 0)
+    mapper.map_frame(view, [])
+    n_world = torch.tensor(R_c2w @ n_cam, dtype=torch.float32)
+    got = mapper.field.normals.detach()
+    assert torch.allclose(got, n_world.expand_as(got), atol=1e-4)
+    # from a second pose the factor lit() applies is the true cosine of each Gaussian
+    c2w_b = c2w.copy()
+    c2w_b[:3, 3] += R_c2w @ np.array([4.0, 1.0, -3.0])
+    w2c_b = torch.tensor(np.linalg.inv(c2w_b), dtype=torch.float32)
+    rel = mapper.field.means.detach() @ w2c_b[:3, :3].T + w2c_b[:3, 3]
+    want = lambert(n_world.expand_as(rel) @ w2c_b[:3, :3].T, rel, cfg.render)
+    shaded = lit(mapper.field, w2c_b, cfg.render).colors.detach()
+    factor = shaded[:, 0] / mapper.field.colors.detach()[:, 0]
+    assert float(want.min()) < 0.97 * float(want.max())  # the second view sees varied angles
+    assert torch.allclose(factor, want, rtol=1e-4)

@@ -82,7 +82,8 @@ class GaussianField:
         self.isotropic = self.settings.isotropic
         _check_shapes(params, self.isotropic)
         self.params: dict[str, torch.nn.Parameter] = {
-            name: torch.nn.Parameter(params[name].detach().clone())
+            # normals are data, not parameters: no gradient, and lr 0 in the optimiser
+            name: torch.nn.Parameter(params[name].detach().clone(), requires_grad=name != "normals")
             for name in param_names(self.isotropic, "normals" in params)
         }
         s = self.settings
@@ -250,7 +251,7 @@ def _edit(field: GaussianField,
         if name not in names:
             continue
         old = group["params"][0]
-        new = torch.nn.Parameter(param_fn(name, old.detach()))
+        new = torch.nn.Parameter(param_fn(name, old.detach()), requires_grad=old.requires_grad)
         state = field.optimizer.state.pop(old, None)
         if state:
             for key in _MOMENT_KEYS:
@@ -262,8 +263,12 @@ def _edit(field: GaussianField,
 
 
 def add_gaussians(field: GaussianField, new: Mapping[str, torch.Tensor]) -> None:
-    """Append Gaussians; their Adam moments start at zero."""
-    n_new = _check_shapes({k: v for k, v in new.items() if v is not None}, field.isotropic)
+    """Append Gaussians; their Adam moments start at zero. `new` must hold the field's parameters
+    (normals exactly when the field stores them)."""
+    new = {k: v for k, v in new.items() if v is not None}
+    if set(new) != set(field.params):
+        raise InputError(f"new Gaussians have {sorted(new)}, the field has {sorted(field.params)}")
+    n_new = _check_shapes(new, field.isotropic)
     if n_new == 0:
         return
 

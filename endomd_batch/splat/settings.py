@@ -103,7 +103,9 @@ class RenderSettings(BaseModel):
         description="Floor of cos θ in the shading (light scattered by the surrounding wall still "
         "reaches a grazing surface); where the observed depth implies a surface steeper than "
         "this at densification, it is taken as an occlusion edge and the Gaussian gets no normal "
-        "(unshaded).",
+        "(unshaded from every pose, so shading steps from min^k to 1 at that angle). The cosine "
+        "is |n·ray|: a surface seen from behind is lit as from the front (never, inside a "
+        "tube).",
     )
     background_rgb: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0),
