@@ -287,7 +287,10 @@ def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(came
     assert d_off == pytest.approx((PLANE_Z - 2.0) * float(disc.float().mean()), rel=1e-4)
     assert d_on == pytest.approx(0.0, abs=1e-6)
 
-    # densification: a carried set that covers the disc keeps static Gaussians out of it
+    # densification: a transient set that covers part of the view keeps static Gaussians out
+    # of it (no mapping steps, so the new frame's set is rendered as densification saw it)
+    on = _cfg("decomposition.occlusion_aware_static=true", "mapping.iterations=0")
+    off = _cfg("mapping.iterations=0")
     mapper = StaticMapper(on, camera, torch.device("cpu"), np.random.default_rng(0))
     mapper.map_frame(view(0), [])
     n0 = len(mapper.field)
@@ -295,14 +298,16 @@ def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(came
     with torch.no_grad():  # opaque on the left of the view, gone on the right
         x_cam = (ts.field.means @ ts.world_to_camera[:3, :3].T + ts.world_to_camera[:3, 3])[:, 0]
         ts.field.params["logit_opacities"].copy_(torch.where(x_cam < 0, 8.0, -20.0))
-    covered = ts.render(camera, on.render).alpha >= 0.5
-    assert 0.3 < float(covered.float().mean()) < 0.7
+    assert 0.3 < float((ts.render(camera, on.render).alpha >= 0.5).float().mean()) < 0.7
     v1 = view(1)
     band = v1.depth.clone()
     band[20:44] = PLANE_Z - 10.0  # a nearer surface across the view: densify wants all of it
     far = MapView(v1.rgb, band, v1.valid, v1.world_to_camera, 1)
     stats = mapper.map_frame(far, [])
-    # the carried set keeps its pixels (camera-attached): only the uncovered ones get Gaussians
+    with torch.no_grad():  # frame 1's set, carried from frame 0's α^t: the left of the view
+        covered = mapper.transients[1].render(camera, on.render).alpha >= 0.5
+    assert 0.2 < float(covered.float().mean()) < 0.8
+    # only the pixels it leaves uncovered get static Gaussians
     new = mapper.field.means.detach()[n0:]
     pc = new @ far.world_to_camera[:3, :3].T + far.world_to_camera[:3, 3]
     u = (pc[:, 0] / pc[:, 2] * camera.fx + camera.cx).round().long().clamp(0, w - 1)
@@ -311,3 +316,36 @@ def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(came
     plain = StaticMapper(off, camera, torch.device("cpu"), np.random.default_rng(0))
     plain.map_frame(view(0), [])
     assert plain.map_frame(far, []).added > 1.5 * stats.added
+
+
+@pytest.mark.parametrize("carry", [True, False])
+def test_alpha_carry_starts_each_gaussian_at_the_previous_frames_alpha(carry, camera,
+                                                                       one_torch_thread):
+    """carry_as = alpha: frame t's set is drawn afresh (Eq. 8) and each Gaussian starts at the
+    previous frame's α^t at its pixel, floored at the small initial opacity."""
+    cfg = _cfg("mapping.iterations=0", f"decomposition.carry={str(carry).lower()}")
+    d = cfg.decomposition
+    assert d.carry_as == "alpha"
+    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper.map_frame(view(0), [])
+    prev = mapper.last_transient
+    with torch.no_grad():  # opaque on the left of the view, gone on the right
+        x_cam = (prev.field.means @ prev.world_to_camera[:3, :3].T
+                 + prev.world_to_camera[:3, 3])[:, 0]
+        prev.field.params["logit_opacities"].copy_(torch.where(x_cam < 0, 8.0, -20.0))
+        prior = prev.render(camera, cfg.render).alpha
+    v1 = view(1)
+    mapper.map_frame(v1, [])
+    ts = mapper.transients[1]
+    assert ts is not prev and len(ts.field) == d.transient_per_frame
+    pc = ts.field.means.detach() @ ts.world_to_camera[:3, :3].T + ts.world_to_camera[:3, 3]
+    assert torch.allclose(pc[:, 2], torch.full_like(pc[:, 2], PLANE_Z), atol=1e-3)  # Eq. 8
+    u = (pc[:, 0] / pc[:, 2] * camera.fx + camera.cx).round().long()
+    v = (pc[:, 1] / pc[:, 2] * camera.fy + camera.cy).round().long()
+    got = ts.field.opacities().detach()
+    if carry:
+        want = prior[v, u].clamp(d.initial_opacity, 0.99)
+        assert float(want.max()) > 0.9 and float(want.min()) == pytest.approx(d.initial_opacity)
+    else:
+        want = torch.full_like(got, d.initial_opacity)
+    assert torch.allclose(got, want, atol=1e-5)

@@ -295,8 +295,19 @@ class DecompositionSettings(Section):
     )
     carry: bool = Field(
         True,
-        description="Warm-start a frame's transient set from the previous frame's, in camera "
-        "coordinates (lens artefacts move with the camera); off: every set starts from Eq. 8.",
+        description="Carry the previous frame's transient evidence into the new frame's set "
+        "(lens artefacts move with the camera; how: carry_as); off: every set starts from Eq. 8 "
+        "with the small initial opacity.",
+    )
+    carry_as: Literal["alpha", "gaussians"] = Field(
+        "alpha",
+        description="alpha: the new set is drawn afresh from the frame (Eq. 8: its depth, its "
+        "colours), and each Gaussian's initial opacity is the previous frame's rendered α^t at "
+        "its pixel, floored at initial_opacity: evidence carried in image space, as Eq. 1 "
+        "carries it to the tracker. gaussians: the previous set itself moves with the camera "
+        "(means, sizes, opacities, colours). Measured on the ablation sequences, 'gaussians' "
+        "claims the same image regions frame after frame and leaves the newest part of the map "
+        "under-fitted (README, 'Ablation').",
     )
     occlusion_aware_static: bool = Field(
         False,

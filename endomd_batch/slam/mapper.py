@@ -176,8 +176,9 @@ class StaticMapper:
             del self.transients[pos]
 
     def _new_transient_set(self, view: MapView, gated: bool) -> TransientSet | None:
-        """Frame t's set: carried from frame t−1's (camera-attached, see carry_transient_set)
-        while the gate's verdict stays the same, else back-projected from the frame (Eq. 8).
+        """Frame t's set, back-projected from the frame (Eq. 8). While the gate's verdict stays
+        the same, frame t−1's evidence is carried (camera-attached): as the initial opacities
+        (carry_as = alpha) or as the set itself (carry_as = gaussians, carry_transient_set).
 
         A change of verdict means the lens state changed — a flush began (the view is water) or
         ended (the lens was washed) — so the previous frame's artefacts are no prior for this one.
@@ -187,11 +188,15 @@ class StaticMapper:
         d = self.cfg.decomposition
         carry = d.carry and self.last_transient is not None and self.last_gated == gated
         self.last_gated = gated
-        if carry:
+        if carry and d.carry_as == "gaussians":
             ts = carry_transient_set(self.last_transient, view.position, view.world_to_camera, d)
         else:
+            prior = None
+            if carry:  # the previous frame's α^t, in its own view: the same pixels
+                with torch.no_grad():
+                    prior = self.last_transient.render(self.camera, self.cfg.render).alpha
             ts = init_transient_set(view.position, view.rgb, view.depth, view.valid, self.camera,
-                                    view.world_to_camera, d, self.rng)
+                                    view.world_to_camera, d, self.rng, prior_alpha=prior)
         self.transients[view.position] = ts
         self.last_transient = ts
         return ts

@@ -103,14 +103,27 @@ def new_params(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_mm: to
                            settings.initial_opacity, isotropic=settings.field.isotropic)
 
 
+MAX_PRIOR_OPACITY = 0.99  # keeps a carried opacity's logit finite and its gradient alive
+
+
 def init_transient_set(position: int, rgb: torch.Tensor, depth_mm: torch.Tensor,
                        valid: torch.Tensor, camera: Camera, world_to_camera: torch.Tensor,
-                       settings: DecompositionSettings, rng: np.random.Generator) -> TransientSet:
-    """A frame's N_t transient Gaussians, back-projected from valid pixels drawn uniformly (Eq. 8)."""
+                       settings: DecompositionSettings, rng: np.random.Generator,
+                       prior_alpha: torch.Tensor | None = None) -> TransientSet:
+    """A frame's N_t transient Gaussians, back-projected from valid pixels drawn uniformly (Eq. 8).
+
+    `prior_alpha` (H, W): the previous frame's rendered α^t (carry_as = alpha). Lens artefacts
+    stay at their pixels, so each Gaussian starts at the opacity the previous frame's transient
+    field had at its pixel, never below the small initial opacity.
+    """
     n = settings.transient_per_frame
     v, u = sample_pixels(valid, n, rng)
     w2c = world_to_camera.detach()
     params = new_params(v, u, rgb, depth_mm, camera, w2c, n, settings)
+    if prior_alpha is not None:
+        a = prior_alpha.detach()[v, u].to(params["logit_opacities"])
+        a = a.clamp(settings.initial_opacity, MAX_PRIOR_OPACITY)
+        params["logit_opacities"] = torch.log(a / (1.0 - a))
     return TransientSet(position, GaussianField(params, settings.field), w2c.clone())
 
 
