@@ -5,6 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def one_line(text: str) -> str:
+    """`text` as one line: its non-blank lines, stripped and joined with " / "."""
+    return " / ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
 class EndoMDError(Exception):
     """An error a user can act on: names the file (when there is one) and the problem."""
 

@@ -7,8 +7,8 @@ over sequences):
   PSNR/SSIM composite vs observed frame (the paper's protocol), PSNR/SSIM static render vs the
   clean frame without lens artefacts (what a surgeon looks at), depth RMSE (mm), ATE (mm),
   transient-mask IoU on non-flush frames, and floaters: the share of static Gaussians farther than
-  2 mm from the true surface (the synthetic colon mesh), after aligning the map with the
-  trajectory's SE(3) Umeyama alignment.
+  2 mm from the true surface (the synthetic colon mesh), after mapping the map's frame onto the
+  ground truth's by the first camera (both trajectories start at their first pose).
 
     .venv/bin/python scripts/benchmark_ablation.py --sequences 4 --frames 60
 """

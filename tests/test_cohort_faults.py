@@ -51,9 +51,7 @@ def cohort(tmp_path_factory):
     shutil.copytree(data / "tiny_000", data / "corrupt")
     (data / "corrupt" / "rgb" / "0003.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     manifest = write_cohort(tmp, data, GOOD + ["missing", "corrupt"], out="ref")
-    t0 = time.monotonic()
-    res = _run(_process_cmd(manifest))
-    return tmp, data, res, time.monotonic() - t0
+    return tmp, data, _run(_process_cmd(manifest))
 
 
 def _ledger_rows(root: Path) -> list[sqlite3.Row]:
@@ -66,7 +64,7 @@ def _ledger_rows(root: Path) -> list[sqlite3.Row]:
 
 
 def test_bad_sequences_fail_alone_with_their_reasons(cohort):
-    tmp, _data, res, _ = cohort
+    tmp, _data, res = cohort
     assert res.returncode == 2, res.stderr[-2000:]
     assert "Traceback" not in res.stderr
     errors = _error_lines(res.stderr)
@@ -121,7 +119,7 @@ def _held_by(root: Path, pids: list[int]) -> list[tuple[str, str, int]]:
 
 
 def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
-    tmp, data, ref_res, ref_seconds = cohort
+    tmp, data, _ = cohort
     manifest = write_cohort(tmp, data, GOOD, out="faulty")
     root = tmp / "faulty"
     rng = random.Random(20240607)
@@ -159,8 +157,7 @@ def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
         log.close()
         if len(kills) >= 5 and rc == 0:
             break
-    print(f"{runs} runs, kills: {kills}")
-    assert len(kills) >= 5
+    print(f"{runs} runs, kills: {kills}")  # the loop only ends with >= 5 kills and rc 0
     assert sum("/" in k for k in kills) >= 4, kills  # most kills hit a worker holding a job
     time.sleep(0.5)  # workers of a killed command notice within a heartbeat and exit
     rows = _ledger_rows(root)
@@ -173,7 +170,7 @@ def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
 
 
 def test_two_commands_at_once_never_run_a_job_twice(cohort):
-    tmp, data, _, _ = cohort
+    tmp, data, _ = cohort
     manifest = write_cohort(tmp, data, GOOD, out="twice")
     cmd = [sys.executable, "-m", "endomd_batch", "process", str(manifest), "--workers", "1"]
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -190,7 +187,7 @@ def test_two_commands_at_once_never_run_a_job_twice(cohort):
 
 
 def test_unwritable_output_root_is_one_line(cohort, tmp_path):
-    _, data, _, _ = cohort
+    _, data, _ = cohort
     blocker = tmp_path / "not_a_folder"
     blocker.write_text("")
     manifest = write_cohort(tmp_path, data, GOOD[:1], out="not_a_folder/out")
@@ -202,7 +199,7 @@ def test_unwritable_output_root_is_one_line(cohort, tmp_path):
 
 
 def test_full_disk_is_one_line_per_failure_not_a_traceback(cohort, tmp_path):
-    _, data, _, _ = cohort
+    _, data, _ = cohort
     manifest = write_cohort(tmp_path, data, GOOD[:1], out="full")
 
     def small_disk():  # files may not grow past 150 kB: writes then fail with EFBIG

@@ -75,11 +75,12 @@ def test_stages_rerun_only_when_their_inputs_or_settings_change(tmp_path):
     assert all((out / n).read_bytes() == b for n, b in slam_outputs.items())
     # --restart forgets the records and the SLAM's checkpoints: every stage runs again
     (out / "checkpoints").mkdir(exist_ok=True)
-    (out / "checkpoints" / "stale").write_bytes(b"x")
+    stale = out / "checkpoints" / "999999.pt"  # newest by name: a resume would pick it first
+    stale.write_bytes(b"x")
     (o,) = run_cohort(m, log=lambda s: None, options=RunOptions(workers=1, devices="cpu",
                                                                  restart=True))
     assert o.ok and set(_outcomes(root, seq).values()) == {("done", "ran")}
-    assert not (out / "checkpoints" / "stale").exists()
+    assert not stale.exists()
 
 
 def test_a_damaged_matcher_cache_is_dropped_and_a_sound_one_kept(tmp_path):

@@ -6,7 +6,6 @@ process that owns the ledger; the executors (local worker processes or Ray tasks
 
 from __future__ import annotations
 
-import shutil
 import time
 import uuid
 from collections.abc import Callable, Mapping
@@ -180,11 +179,9 @@ def run_cohort(
     with Ledger(Path(m.output_root) / LEDGER_NAME, options.stale_after_s) as ledger:
         ledger.start_run(run_id, options.executor)
         try:
-            joined = ledger.enqueue(run_id, jobs, retries + 1, force=force or options.restart,
-                                    failed_now=failed_now)
-            if options.restart and not joined:
-                for e in entries:  # the SLAM resumes from these unless told to start over
-                    shutil.rmtree(output_dir(m, e) / "checkpoints", ignore_errors=True)
+            # a forced slam job starts over and clears its checkpoints (slam_stage, resume=False)
+            ledger.enqueue(run_id, jobs, retries + 1, force=force or options.restart,
+                           failed_now=failed_now)
             if options.executor == "ray":
                 from endomd_batch.batch.ray_executor import RayExecutor
 

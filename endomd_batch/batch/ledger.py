@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from endomd_batch.errors import EndoMDError
+from endomd_batch.errors import EndoMDError, one_line
 
 LEDGER_NAME = "ledger.sqlite"
 SCHEMA_VERSION = 2
@@ -120,10 +120,6 @@ def pid_alive(pid: int) -> bool:
             return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
     except (OSError, IndexError):
         return True
-
-
-def _one_line(text: str) -> str:
-    return " / ".join(part.strip() for part in str(text).splitlines() if part.strip())
 
 
 class Ledger:
@@ -335,7 +331,7 @@ class Ledger:
 
     def _release(self, db: sqlite3.Connection, seq_id: str, stage: str, attempts: int,
                  max_attempts: int, error: str, worker: str | None) -> str:
-        error = _one_line(error)
+        error = one_line(error)
         state = PENDING if attempts < max_attempts else FAILED
         db.execute(
             "UPDATE jobs SET state=?, error=?, finished_at=?, input_hash=NULL, config_hash=NULL"

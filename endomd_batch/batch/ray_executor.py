@@ -15,10 +15,8 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict
 
-from endomd_batch.batch.workers import Event, WorkerPlan, record_result
+from endomd_batch.batch.workers import POLL_S, Event, WorkerPlan, record_result
 from endomd_batch.errors import EndoMDError
-
-POLL_S = 0.25
 
 
 def _task(spec: dict, device: str, recorded: tuple, threads: int) -> dict:
@@ -110,6 +108,13 @@ class RayExecutor:
                         plan.threads)
                     inflight[ref] = (claim, (plan, wid))
                     on_event(Event("start", claim.seq_id, claim.stage, worker=wid.name))
+                # heartbeat first: a run that only waits on jobs another command holds must
+                # still look alive to that command
+                if time.monotonic() - last_hb > self.heartbeat_s:
+                    for _claim, (_plan, wid) in inflight.values():
+                        ledger.heartbeat(wid)
+                    ledger.heartbeat_run(run_id)
+                    last_hb = time.monotonic()
                 if not inflight:
                     if not ledger.has_open_jobs(seq_ids):
                         break
@@ -120,11 +125,6 @@ class RayExecutor:
                     claim, slot = inflight.pop(ref)
                     free.append(slot)
                     self._record(ray, ledger, ref, claim, slot[1], on_event)
-                if time.monotonic() - last_hb > self.heartbeat_s:
-                    for _claim, (_plan, wid) in inflight.values():
-                        ledger.heartbeat(wid)
-                    ledger.heartbeat_run(run_id)
-                    last_hb = time.monotonic()
         finally:
             for ref in inflight:
                 ray.cancel(ref, force=True)

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from endomd_batch.errors import EndoMDError
+from endomd_batch.errors import EndoMDError, one_line
 
 STAGES = ("ingest", "match", "slam", "export", "evaluate")
 FRAME_STORE_NAME = "frames.h5"
@@ -282,7 +282,7 @@ def describe_error(exc: BaseException, where: str | None = None) -> str:
     full = next((m for m in _DISK_FULL if m in text), None)
     if full is not None and not isinstance(exc, EndoMDError):
         text = f"{getattr(exc, 'filename', None) or where}: disk full while writing ({full})"
-    return " / ".join(p.strip() for p in text.splitlines() if p.strip())
+    return one_line(text)
 
 
 def sweep_partial_files(out_dir: Path) -> list[Path]:

@@ -197,11 +197,10 @@ class LocalExecutor:
     """Runs worker processes until every job of the cohort is finished or failed."""
 
     def __init__(self, plans: list[WorkerPlan], stale_after_s: float = 60.0,
-                 heartbeat_s: float = 2.0, max_respawns: int | None = None):
+                 heartbeat_s: float = 2.0):
         self.plans = plans
         self.stale_after_s = stale_after_s
         self.heartbeat_s = heartbeat_s
-        self.max_respawns = max_respawns
 
     def run(self, ledger, run_id: str, seq_ids: list[str],
             on_event: Callable[[Event], None]) -> None:
@@ -218,8 +217,7 @@ class LocalExecutor:
 
         # a crash loop cannot go on for ever: each death costs the held job an attempt, and
         # this caps deaths between jobs
-        cap = (self.max_respawns if self.max_respawns is not None
-               else 2 * len(seq_ids) * len(STAGES) + len(self.plans))
+        cap = 2 * len(seq_ids) * len(STAGES) + len(self.plans)
         procs = [(plan, start(plan)) for plan in self.plans]
         fatal: str | None = None
         respawns, last_hb = 0, time.monotonic()

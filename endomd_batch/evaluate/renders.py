@@ -10,9 +10,8 @@ import numpy as np
 import torch
 
 from endomd_batch.config import EndoMDConfig
-from endomd_batch.errors import InputError
 from endomd_batch.export.exr import mask_name, read_alpha_exr
-from endomd_batch.export.transient import MASK_DIR, RENDERS_NAME
+from endomd_batch.export.transient import MASK_DIR, RENDERS_NAME, TransientRenders
 from endomd_batch.splat.camera import Camera
 from endomd_batch.splat.ply import read_ply
 from endomd_batch.splat.render import render
@@ -39,13 +38,8 @@ class StaticRenderer:
 
     def __init__(self, ply_path: Path, K: np.ndarray, width: int, height: int, cfg: EndoMDConfig):
         self.device = eval_device(cfg)
-        try:
-            g = read_ply(ply_path, isotropic=cfg.field.isotropic, device=self.device)
-        except InputError:
-            if not Path(ply_path).is_file():
-                raise
-            g = read_ply(ply_path, isotropic=False, device=self.device)
-        self.gaussians = g
+        # three scale columns whatever the field was: an isotropic map renders the same
+        self.gaussians = read_ply(ply_path, isotropic=False, device=self.device)
         self.camera = Camera.from_K(K, width, height)
         self.settings = cfg.render
 
@@ -58,58 +52,37 @@ class StaticRenderer:
 
 
 class TransientOutputs:
-    """The transient field a run exported: per-frame alpha (EXR) and/or colour (HDF5)."""
+    """The transient field a run exported: per-frame alpha (EXR) and the HDF5 renders
+    (export.transient.TransientRenders) that the composite is rebuilt from."""
 
     def __init__(self, out_dir: Path):
         self.exr_dir = out_dir / MASK_DIR
         self.h5_path = out_dir / RENDERS_NAME
-        self._h5 = None
-        self._row: dict[int, int] = {}
-        if self.h5_path.is_file():
-            import h5py
-            import hdf5plugin  # noqa: F401  (in case the writer compressed with LZ4)
-
-            try:
-                self._h5 = h5py.File(self.h5_path, "r")
-                for k in ("frame_index", "alpha", "rgb"):
-                    if k not in self._h5:
-                        raise InputError(f"missing dataset {k!r}", self.h5_path)
-                idx = self._h5["frame_index"][()]
-            except OSError:
-                raise InputError("not a readable HDF5 file", self.h5_path) from None
-            self._row = {int(i): r for r, i in enumerate(idx)}
-
-    @property
-    def has_colour(self) -> bool:
-        return self._h5 is not None
+        self._renders = TransientRenders(self.h5_path) if self.h5_path.is_file() else None
 
     @property
     def has_alpha(self) -> bool:
-        return self._h5 is not None or self.exr_dir.is_dir()
+        return self._renders is not None or self.exr_dir.is_dir()
 
     def alpha(self, index: int) -> np.ndarray | None:
-        """The exported transient alpha of a frame (EXR first, else the HDF5 copy) or None."""
+        """The exported transient alpha of a frame: the EXR mask (what a reviewer opens and
+        what is scored), else the HDF5 copy; None without either."""
         p = self.exr_dir / mask_name(index)
         if p.is_file():
             return read_alpha_exr(p)
-        if index in self._row:
-            return self._h5["alpha"][self._row[index]].astype(np.float32) / 255.0
+        if self._renders is not None and index in self._renders:
+            return self._renders.alpha(index)
         return None
 
-    def colour(self, index: int) -> np.ndarray | None:
-        """Premultiplied transient colour Î^t (H, W, 3) float32, or None."""
-        if index not in self._row:
-            return None
-        return self._h5["rgb"][self._row[index]].astype(np.float32) / 255.0
-
     def composite(self, index: int, static_rgb: np.ndarray) -> np.ndarray | None:
-        """Î = Î^t + (1 − α^t)·Î^s (Eq. 6), or None without this frame's transient render."""
-        if index not in self._row:
+        """Î = Î^t + (1 − α^t)·Î^s (Eq. 6) from the HDF5 row (alpha and colour quantised alike),
+        or None without this frame's transient render."""
+        r = self._renders
+        if r is None or index not in r:
             return None
-        a = self._h5["alpha"][self._row[index]].astype(np.float32) / 255.0
-        return np.clip(self.colour(index) + (1.0 - a)[..., None] * static_rgb, 0.0, 1.0)
+        return np.clip(r.rgb(index) + (1.0 - r.alpha(index))[..., None] * static_rgb, 0.0, 1.0)
 
     def close(self) -> None:
-        if self._h5 is not None:
-            self._h5.close()
-            self._h5 = None
+        if self._renders is not None:
+            self._renders.close()
+            self._renders = None

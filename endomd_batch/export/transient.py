@@ -20,6 +20,7 @@ import h5py
 import numpy as np
 
 from endomd_batch.atomic import atomic_path
+from endomd_batch.errors import InputError
 from endomd_batch.export.exr import mask_name, write_alpha_exr
 
 MASK_DIR = "transient"
@@ -114,8 +115,47 @@ def remove_transient_outputs(out_dir: Path) -> None:
     (out_dir / RENDERS_NAME).unlink(missing_ok=True)
 
 
+class TransientRenders:
+    """Reads `transient_renders.h5` row by row (the layout `_create` writes): frame i's α^t and
+    premultiplied colour as float32 in [0, 1]. Raises InputError on a file that is not one."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self._f = h5py.File(self.path, "r")
+        except OSError:
+            raise InputError("not a readable HDF5 file", self.path) from None
+        missing = [k for k in ("frame_index", "alpha", "rgb") if k not in self._f]
+        if missing:
+            self._f.close()
+            raise InputError(f"missing dataset {missing[0]!r}", self.path)
+        self.frame_index = self._f["frame_index"][()]
+        self._row = {int(i): r for r, i in enumerate(self.frame_index)}
+        self._scale = float(self._f.attrs.get("alpha_scale", 255.0))
+
+    def __contains__(self, index: int) -> bool:
+        return index in self._row
+
+    def _read(self, name: str, index: int | slice) -> np.ndarray:
+        row = index if isinstance(index, slice) else self._row[index]
+        return self._f[name][row].astype(np.float32) / self._scale
+
+    def alpha(self, index: int | slice) -> np.ndarray:
+        """α^t of frame `index` (original frame index), or of the rows in a slice."""
+        return self._read("alpha", index)
+
+    def rgb(self, index: int | slice) -> np.ndarray:
+        """Premultiplied transient colour of frame `index`, or of the rows in a slice."""
+        return self._read("rgb", index)
+
+    def close(self) -> None:
+        self._f.close()
+
+
 def read_transient_renders(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frame_index (N,), alpha (N, H, W) float32 in [0, 1], rgb (N, H, W, 3) float32)."""
-    with h5py.File(path, "r") as f:
-        return (f["frame_index"][:], f["alpha"][:].astype(np.float32) / 255.0,
-                f["rgb"][:].astype(np.float32) / 255.0)
+    r = TransientRenders(path)
+    try:
+        return r.frame_index, r.alpha(slice(None)), r.rgb(slice(None))
+    finally:
+        r.close()

@@ -33,8 +33,7 @@ from endomd_batch.splat.render import (
     FieldRender,
     RenderResult,
     depth_normals,
-    lambert,
-    light_scale,
+    light_factor,
     render_field,
 )
 
@@ -208,23 +207,14 @@ class StaticMapper:
         return depth_normals(view.depth, self.camera, min_cos=self.cfg.render.light_cosine_min)
 
     def _albedo(self, view: MapView, normals_cam: torch.Tensor | None) -> torch.Tensor:
-        """The frame's colours divided by the light's falloff at each pixel's distance and, with
-        normals, by its Lambert factor, so that new static Gaussians render back to the observed
-        colours (identity when both are off)."""
+        """The frame's colours divided by the camera light's factor at each pixel's surface point
+        (render.light_factor), so that new static Gaussians render back to the observed colours
+        (identity when the light model is off)."""
         r = self.cfg.render
         if r.light_falloff_exponent == 0.0 and normals_cam is None:
             return view.rgb
-        cam = self.camera
-        h, w = view.depth.shape
-        v, u = torch.meshgrid(torch.arange(h, device=view.depth.device),
-                              torch.arange(w, device=view.depth.device), indexing="ij")
-        x, y = (u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy
-        ray = torch.sqrt(x ** 2 + y ** 2 + 1.0)
-        scale = light_scale(view.depth * ray, r)
-        if normals_cam is not None and r.light_cosine_exponent != 0.0:
-            points = torch.stack([x, y, torch.ones_like(x)], -1) * view.depth.unsqueeze(-1)
-            scale = scale * lambert(normals_cam, points, r)
-        return view.rgb / scale.unsqueeze(-1)
+        points = self.camera.pixel_rays(view.depth.device) * view.depth.unsqueeze(-1)
+        return view.rgb / light_factor(points, normals_cam, r).unsqueeze(-1)
 
     def _maybe_recycle(self, ts: TransientSet, view: MapView, pred_rgb: torch.Tensor) -> int:
         d = self.cfg.decomposition
@@ -237,20 +227,16 @@ class StaticMapper:
         c = self.cfg
         before = self.render(view.world_to_camera) if len(self.field) else None
         normals = self._normals(view)
-        occluding = self.decomposition and c.decomposition.occlusion_aware_static
+        ts = self._new_transient_set(view, gated=True)
         depth = view.depth
-        if occluding:  # the frame's set first: no static Gaussian where it covers the view
-            ts = self._new_transient_set(view, gated=True)
-            if ts is not None:
-                with torch.no_grad():
-                    covered = ts.render(self.camera, c.render).alpha >= 0.5
-                depth = torch.where(covered, torch.zeros_like(depth), depth)
+        if ts is not None and c.decomposition.occlusion_aware_static:
+            with torch.no_grad():  # no static Gaussian where the frame's set covers the view
+                covered = ts.render(self.camera, c.render).alpha >= 0.5
+            depth = torch.where(covered, torch.zeros_like(depth), depth)
         added = densify_from_frame(
             self.field, self._albedo(view, normals), depth, self.camera, view.world_to_camera,
             c.densify, render=before.static if before is not None else None, normals_cam=normals,
         )
-        if not occluding:
-            self._new_transient_set(view, gated=True)
         loss_val, recycled = float("nan"), 0
         for _ in range(c.mapping.iterations):
             use_current = not window or self.rng.random() < c.mapping.current_frame_fraction

@@ -28,6 +28,7 @@ live while their frame is in the mapping window.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable
@@ -484,14 +485,8 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.array(a, copy=True))
 
 
-_LOG_FIELDS = ("frame", "position", "gate", "rho", "n_valid", "relocalized", "keyframe",
-               "track_ms", "map_ms", "n_static", "path", "mapped", "transient_fraction")
-
-
 def _log_state(lg: FrameLog) -> dict:
-    d = {k: getattr(lg, k) for k in _LOG_FIELDS}
-    d["path"] = lg.path.value
-    return d
+    return {**dataclasses.asdict(lg), "path": lg.path.value}
 
 
 def _log_from_state(d: dict) -> FrameLog:

@@ -26,6 +26,7 @@ import torch
 
 from endomd_batch.config.models import DecompositionSettings
 from endomd_batch.errors import InputError
+from endomd_batch.geometry.se3 import quat_wxyz_from_matrix
 from endomd_batch.splat import Camera, GaussianField
 from endomd_batch.splat.densify import pixel_gaussians
 from endomd_batch.splat.field import reset_gaussians
@@ -122,8 +123,8 @@ def init_transient_set(position: int, rgb: torch.Tensor, depth_mm: torch.Tensor,
     params = new_params(v, u, rgb, depth_mm, camera, w2c, n, settings)
     if prior_alpha is not None:
         a = prior_alpha.detach()[v, u].to(params["logit_opacities"])
-        a = a.clamp(settings.initial_opacity, MAX_PRIOR_OPACITY)
-        params["logit_opacities"] = torch.log(a / (1.0 - a))
+        params["logit_opacities"] = torch.logit(a.clamp(settings.initial_opacity,
+                                                        MAX_PRIOR_OPACITY))
     return TransientSet(position, GaussianField(params, settings.field), w2c.clone())
 
 
@@ -140,8 +141,6 @@ def carry_transient_set(prev: TransientSet, position: int, world_to_camera: torc
     params["means"] = params["means"] @ move[:3, :3].T.to(params["means"]) + move[:3, 3].to(
         params["means"])
     if "quats" in params:  # rotate with the camera: q ← q_move ⊗ q
-        from endomd_batch.geometry.se3 import quat_wxyz_from_matrix
-
         qm = torch.as_tensor(quat_wxyz_from_matrix(move[:3, :3].double().cpu().numpy()),
                              dtype=params["quats"].dtype, device=params["quats"].device)
         params["quats"] = _quat_mul(qm.expand_as(params["quats"]), params["quats"])

@@ -56,6 +56,15 @@ class Camera:
         return Camera(w, h, self.fx * sx, self.fy * sy,
                       (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
 
+    def pixel_rays(self, device: torch.device | str = "cpu",
+                   dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """(H, W, 3) ray through each pixel centre scaled to z = 1: ((u − cx)/fx, (v − cy)/fy, 1).
+        Times a z-depth map (…[..., None]) it gives the camera-frame points."""
+        v, u = torch.meshgrid(torch.arange(self.height, device=device, dtype=dtype),
+                              torch.arange(self.width, device=device, dtype=dtype), indexing="ij")
+        return torch.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy,
+                            torch.ones_like(u)], -1)
+
     @property
     def focal_mean(self) -> float:
         return 0.5 * (self.fx + self.fy)

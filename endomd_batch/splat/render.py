@@ -113,9 +113,7 @@ def depth_normals(depth_z: torch.Tensor, camera: Camera, step_px: int = 2,
     z = depth_z.detach()
     h, w = z.shape
     s = int(step_px)
-    v, u = torch.meshgrid(torch.arange(h, device=z.device, dtype=z.dtype),
-                          torch.arange(w, device=z.device, dtype=z.dtype), indexing="ij")
-    p = torch.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], -1)
+    p = camera.pixel_rays(z.device, z.dtype) * z.unsqueeze(-1)
     pp = torch.nn.functional.pad(p.permute(2, 0, 1).unsqueeze(0), (s, s, s, s))[0].permute(1, 2, 0)
 
     def tangent(fwd: torch.Tensor, bwd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -147,6 +145,17 @@ def lambert(normals: torch.Tensor, points: torch.Tensor, settings: RenderSetting
     return torch.where(known, f, torch.ones_like(f))
 
 
+def light_factor(points_cam: torch.Tensor, normals_cam: torch.Tensor | None,
+                 settings: RenderSettings) -> torch.Tensor:
+    """(...,) what the camera's light multiplies a stored static colour by at camera-frame
+    `points_cam` (..., 3): the falloff with distance and, given normals, Lambert's cosine. The
+    one definition of the light model: `lit` applies it, densification divides it out."""
+    f = light_scale(points_cam.norm(dim=-1), settings)
+    if normals_cam is not None and settings.light_cosine_exponent != 0.0:
+        f = f * lambert(normals_cam, points_cam, settings)
+    return f
+
+
 def lit(gaussians, world_to_camera: torch.Tensor, settings: RenderSettings):
     """The static field as the camera's light shows it from this pose: colours times the falloff
     with distance (RenderSettings.light_falloff_exponent) and, for Gaussians with normals,
@@ -157,9 +166,7 @@ def lit(gaussians, world_to_camera: torch.Tensor, settings: RenderSettings):
         return gaussians
     w2c = world_to_camera.to(gaussians.means)
     rel = gaussians.means @ w2c[:3, :3].T + w2c[:3, 3]
-    scale = light_scale(rel.norm(dim=1), settings)
-    if shade:
-        scale = scale * lambert(normals @ w2c[:3, :3].T, rel, settings)
+    scale = light_factor(rel, normals @ w2c[:3, :3].T if shade else None, settings)
     colors = gaussians.colors * scale.unsqueeze(1)
     return Gaussians(gaussians.means, gaussians.log_scales, gaussians.logit_opacities, colors,
                      gaussians.quats)
