@@ -26,7 +26,21 @@ if [ "${1:-}" = "--test" ] && ! command -v chromium >/dev/null 2>&1; then
 fi
 stamp=.venv/.endomd-installed
 want=$(sha256sum pyproject.toml | cut -c1-16)
+# The fused CPU rasterizer (endomd_batch/splat/csrc): compiled here, on this machine, into
+# .venv/torch_extensions (torch's extension mechanism: ninja + the system C++ compiler; nothing
+# prebuilt is downloaded). Up to date: a no-op. If it fails, the tool says so once at run time and
+# renders with the PyTorch backend; with --test (CI) a failed build is an error.
+build_kernel() {
+  if ! "$VPY" -c "from endomd_batch.splat.raster_cpp import build_kernel; build_kernel()" \
+       >.venv/kernel-build.log 2>&1; then
+    tail -n 20 .venv/kernel-build.log >&2
+    echo "setup: building the fused CPU rasterizer failed (log: .venv/kernel-build.log);" \
+         "the PyTorch renderer will be used" >&2
+    if [ "${1:-}" = "--test" ]; then exit 1; fi
+  fi
+}
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VPY" -c "import endomd_batch, torch" 2>/dev/null; then
+  build_kernel "${1:-}"
   exit 0
 fi
 "$VPY" -m pip install --quiet --upgrade pip setuptools wheel >/dev/null 2>&1 || true
@@ -50,3 +64,5 @@ if ! "$VPY" -m pip install -e ".[dev]" >"$log" 2>&1; then
   exit 1
 fi
 echo "$want" > "$stamp"
+echo "setup: compiling the fused CPU rasterizer (once; about a minute)" >&2
+build_kernel "${1:-}"

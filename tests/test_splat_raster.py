@@ -5,7 +5,8 @@ import math
 import pytest
 import torch
 
-from endomd_batch.splat import Camera, Gaussians, RenderSettings, render
+from endomd_batch.splat import Camera, Gaussians, render
+from endomd_batch.splat import RenderSettings as _RenderSettings
 from endomd_batch.splat.project import project
 from endomd_batch.splat.raster_torch import bin_tiles, rasterize_torch
 from endomd_batch.splat.testing import colon_camera, composite_reference, random_gaussians
@@ -14,6 +15,11 @@ F64 = torch.float64
 EYE = torch.eye(4, dtype=F64)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def RenderSettings(**kw):
+    """This file tests the PyTorch reference (the fused kernel: test_splat_raster_cpp.py)."""
+    return _RenderSettings(**{"backend": "torch", **kw})
 
 
 

@@ -127,7 +127,10 @@ def test_bad_inputs_raise_input_errors():
 
 def test_backend_choice():
     cpu = torch.device("cpu")
-    assert resolve_backend(RenderSettings(), cpu) == "torch"
+    from endomd_batch.splat.raster_cpp import kernel_available
+
+    # auto on the CPU: the fused kernel where it builds (setup.sh), else the reference
+    assert resolve_backend(RenderSettings(), cpu) == ("cpp" if kernel_available() else "torch")
     assert resolve_backend(RenderSettings(backend="torch"), cpu) == "torch"
     with pytest.raises(ConfigError, match="CUDA"):
         resolve_backend(RenderSettings(backend="gsplat"), cpu)

@@ -48,9 +48,19 @@ class RenderResult:
 
 
 def resolve_backend(settings: RenderSettings, device: torch.device) -> str:
-    """'torch' or 'gsplat' for this device (`auto`: gsplat on CUDA when installed)."""
+    """'torch', 'cpp' or 'gsplat' for this device (`auto`: the fused kernel on the CPU when it
+    builds/loads, gsplat on CUDA when installed, else torch)."""
     if settings.backend == "torch":
         return "torch"
+    if settings.backend == "cpp":
+        if device.type != "cpu":
+            raise ConfigError(f"render.backend 'cpp' (the fused CPU kernel) needs the CPU, got {device}")
+        from endomd_batch.splat.raster_cpp import kernel_available
+
+        if not kernel_available():
+            raise ConfigError("render.backend 'cpp': the fused CPU kernel could not be built or "
+                              "loaded (run scripts/setup.sh; 'auto' falls back to 'torch')")
+        return "cpp"
     if settings.backend == "gsplat":
         if device.type != "cuda":
             raise ConfigError(f"render.backend 'gsplat' needs a CUDA device, got {device}")
@@ -65,6 +75,11 @@ def resolve_backend(settings: RenderSettings, device: torch.device) -> str:
 
         if gsplat_available():
             return "gsplat"
+    if device.type == "cpu":
+        from endomd_batch.splat.raster_cpp import kernel_available
+
+        if kernel_available():
+            return "cpp"
     return "torch"
 
 
@@ -82,10 +97,13 @@ def render_field(gaussians, camera: Camera, world_to_camera: torch.Tensor,
 
         rgb, depth_sum, alpha, visible = render_gsplat(gaussians, camera, world_to_camera, settings)
     else:
-        from endomd_batch.splat.raster_torch import rasterize_torch
+        if backend == "cpp":
+            from endomd_batch.splat.raster_cpp import rasterize_cpp as rasterize
+        else:
+            from endomd_batch.splat.raster_torch import rasterize_torch as rasterize
 
         proj = project(gaussians, camera, world_to_camera, settings)
-        rgb, depth_sum, alpha = rasterize_torch(proj, camera, settings)
+        rgb, depth_sum, alpha = rasterize(proj, camera, settings)
         visible = proj.visible_mask()
     thr = settings.depth_alpha_min
     depth = torch.where(alpha > thr, depth_sum / alpha.clamp_min(thr), torch.zeros_like(alpha))

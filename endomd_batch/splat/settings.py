@@ -16,16 +16,17 @@ class RenderSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    backend: Literal["auto", "torch", "gsplat"] = Field(
+    backend: Literal["auto", "torch", "cpp", "gsplat"] = Field(
         "auto",
-        description="Rasterizer: 'torch' (pure PyTorch, CPU and CUDA, the reference), 'gsplat' "
-        "(CUDA only, needs the optional gsplat package), 'auto' = gsplat on a CUDA device when it "
-        "is installed, else torch.",
+        description="Rasterizer: 'torch' (pure PyTorch, CPU and CUDA, the reference), 'cpp' (the "
+        "fused C++ CPU kernel built by scripts/setup.sh; CPU only), 'gsplat' (CUDA only, needs "
+        "the optional gsplat package), 'auto' = cpp on the CPU when the kernel builds/loads "
+        "(else torch, said once), gsplat on a CUDA device when it is installed, else torch.",
     )
     tile_size_px: int = Field(
         8, ge=2, le=64,
-        description="Side of the square pixel tiles the PyTorch backend bins Gaussians into. "
-        "Smaller tiles evaluate fewer empty Gaussian-pixel pairs; 8 is fastest on CPU.",
+        description="Side of the square pixel tiles the PyTorch and cpp backends bin Gaussians "
+        "into. Smaller tiles evaluate fewer empty Gaussian-pixel pairs; 8 is fastest on CPU.",
     )
     gsplat_tile_size_px: int = Field(16, ge=2, le=64, description="Tile side for gsplat.")
     near_mm: float = Field(
