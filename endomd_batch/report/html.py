@@ -1,5 +1,9 @@
-"""`<output_root>/report/index.html`: the cohort table, linking one page per sequence with its
-plots. Images are PNG files next to the pages; CSS is inline; nothing is fetched from elsewhere."""
+"""`<output_root>/report/`: `index.html` (the cohort table with three mesh thumbnails per sequence,
+or the ledger's error for a failed one) and one page per sequence: the interactive 3D view (mesh
+| Gaussians, trajectories, frusta), the lens timeline and strip, what the colours mean, the
+figures and the metrics. Images are PNG files next to the pages, CSS is inline, and the one
+script, `plotly.min.js`, is written once at the folder's top and referenced relatively: the
+folder opens anywhere, from file://, with the network off."""
 
 from __future__ import annotations
 
@@ -9,9 +13,10 @@ import shutil
 from pathlib import Path
 
 from endomd_batch.atomic import write_text_atomic
+from endomd_batch.config import EndoMDConfig
 from endomd_batch.errors import InputError
 from endomd_batch.evaluate.plots import PLOTS_DIR, sequence_plots
-from endomd_batch.evaluate.sequence import METRICS_NAME
+from endomd_batch.evaluate.sequence import METRICS_NAME, run_config
 from endomd_batch.evaluate.summary import (
     COLUMNS,
     TABLE1,
@@ -23,8 +28,12 @@ from endomd_batch.evaluate.summary import (
     summary_rows,
     write_summary,
 )
+from endomd_batch.report.assets import PLOTLY_JS, write_plotly_js
+from endomd_batch.report.failures import SequenceState, ledger_states
+from endomd_batch.report.thumbnails import VIEWS, write_thumbnails
 
 REPORT_DIR = "report"
+PLOT_CONFIG = {"displaylogo": False, "responsive": True}
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em;
 color:#222;background:#fff;max-width:1200px}
@@ -35,13 +44,20 @@ th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}
 tr.stat td{background:#fafafa;font-weight:600}
 img{max-width:100%;border:1px solid #ddd;margin:0.3em 0}
 .na{color:#999}.note{color:#555;font-size:0.85em}
+td.thumbs{white-space:nowrap;padding:2px;min-width:300px}
+td.thumbs img{width:96px;max-width:none;margin:0 1px;border:0;vertical-align:middle}
+tr.failed td{background:#fff4f4}td.error{color:#a40000;text-align:left;font-size:0.85em;
+max-width:60em}.formula{font-family:ui-monospace,Menlo,Consolas,monospace;background:#f6f6f6;
+padding:0.4em 0.6em;display:inline-block}
 """
 
 
-def _page(title: str, body: str) -> str:
+def _page(title: str, body: str, script: str | None = None) -> str:
+    """A page; `script`: a relative path to load in the head (the report's plotly bundle)."""
+    head = f'<script src="{html.escape(script)}" charset="utf-8"></script>' if script else ""
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
             f'<meta name="viewport" content="width=device-width, initial-scale=1">'
-            f'<title>{html.escape(title)}</title><style>{CSS}</style></head>'
+            f'<title>{html.escape(title)}</title><style>{CSS}</style>{head}</head>'
             f'<body>\n{body}\n</body></html>\n')
 
 
@@ -49,19 +65,42 @@ def _num(x: float | None, decimals: int) -> str:
     return '<span class="na">n/a</span>' if x is None else f"{x:.{decimals}f}"
 
 
-def _cohort_table(rows: list[dict]) -> str:
+def _thumbs_cell(sid: str, seq: str, state: SequenceState | None, has_thumbs: bool) -> str:
+    if has_thumbs:
+        imgs = "".join(f'<img src="{sid}/thumb_{v}.png" alt="{sid}: mesh, {v} view" '
+                       f'title="{v} view">' for v in VIEWS)
+        return f'<td class="thumbs"><a href="{sid}/index.html">{imgs}</a></td>'
+    why = state.message if state is not None else "no mesh.ply"
+    return f'<td class="error">{html.escape(why)}</td>'
+
+
+def _cohort_table(rows: list[dict], states: dict[str, SequenceState],
+                  thumbs: set[str]) -> str:
     cols = [c for c in COLUMNS if c[0] in TABLE1] + [c for c in COLUMNS if c[0] not in TABLE1]
     head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h, _ in cols)
-    out = [f"<table><tr><th>Sequence</th><th>memory</th><th>decomp.</th>{head}</tr>"]
+    out = [f"<table><tr><th>Sequence</th><th>mesh (side / top / end)</th><th>memory</th>"
+           f"<th>decomp.</th>{head}</tr>"]
     for r in rows:
         sid = html.escape(r["sequence"])
+        st = states.get(r["sequence"])
         flags = "".join(f"<td>{'✓' if r[k] else ''}</td>" for k in ("memory", "decomposition"))
         cells = "".join(f"<td>{_num(r[n], d)}</td>" for n, _, _, d in cols)
-        out.append(f'<tr><td><a href="{sid}/index.html">{sid}</a></td>{flags}{cells}</tr>')
+        cls = ' class="failed"' if st is not None and st.failed else ""
+        out.append(f'<tr{cls}><td><a href="{sid}/index.html">{sid}</a></td>'
+                   f"{_thumbs_cell(sid, r['sequence'], st, r['sequence'] in thumbs)}"
+                   f"{flags}{cells}</tr>")
+    evaluated = {r["sequence"] for r in rows}
+    for seq, st in sorted(states.items()):
+        if seq in evaluated:
+            continue
+        label = "FAILED" if st.failed else "not evaluated"
+        out.append(f'<tr class="failed"><td>{html.escape(seq)}</td><td class="error" '
+                   f'colspan="{len(cols) + 3}"><b>{label}</b> — {html.escape(st.message)}</td>'
+                   f"</tr>")
     for label, k in (("mean", 0), ("std", 1)):
         cells = "".join(f"<td>{_num(mean_std([r[n] for r in rows])[k], d)}</td>"
                         for n, _, _, d in cols)
-        out.append(f'<tr class="stat"><td>{label}</td><td></td><td></td>{cells}</tr>')
+        out.append(f'<tr class="stat"><td>{label}</td><td></td><td></td><td></td>{cells}</tr>')
     out.append("</table>")
     return "\n".join(out)
 
@@ -113,8 +152,110 @@ FIGURES = (
 )
 
 
-def sequence_page(seq_dir: Path, page_dir: Path) -> Path:
+def colours_note(cfg: EndoMDConfig) -> str:
+    """What the two layers' colours are, and the formula from the PLY's colour to what the scope
+    saw (render.light_factor, the project's one definition of the light model)."""
+    r = cfg.render
+    on = r.light_falloff_exponent != 0.0 or r.light_cosine_exponent != 0.0
+    state = (f"on in this run: k_f = {r.light_falloff_exponent:g}, d_ref = "
+             f"{r.light_reference_mm:g} mm, k_c = {r.light_cosine_exponent:g}, c_min = "
+             f"{r.light_cosine_min:g}, near = {r.near_mm:g} mm" if on else
+             "off in this run (both exponents 0): the factor is 1, stored colour = seen colour")
+    return (
+        "<h3>What the colours mean</h3><p><b>mesh.ply</b> (left) is fused (TSDF) from the static "
+        "map rendered <i>with</i> the light model at the keyframe poses: its colours are what the "
+        "scope saw, darker where the wall was far from the tip. <b>static_gaussians.ply</b> "
+        "(right) stores per Gaussian c = 0.5 + C0·f_dc (C0 = 0.28209479, the degree-0 SH band): "
+        "with the light model on that is the <i>albedo</i>, the light divided out. The light "
+        f"model (render.light_*) is {html.escape(state)}. A Gaussian at camera-frame position p, "
+        "with normal n, was seen as</p>"
+        '<p class="formula">c_seen = c · (d_ref / max(|p|, near))^k_f · '
+        "max(|n·p| / |p|, c_min)^k_c</p>"
+        '<p class="note">before alpha compositing and clipping to [0, 1]; the cosine factor '
+        "applies only to Gaussians with a normal (nx, ny, nz ≠ 0) and k_c &gt; 0. The 3D view "
+        "adds its own soft headlight shading to the mesh so that its shape reads.</p>")
+
+
+def _figure_html(fig, div_id: str, post_script: str | None = None) -> str:
+    import plotly.io as pio
+
+    return pio.to_html(fig, full_html=False, include_plotlyjs=False, div_id=div_id,
+                       config=PLOT_CONFIG, post_script=post_script)
+
+
+def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
+    from endomd_batch.report.view3d import DIV_ID, LINK_CAMERAS_JS, scene_data, view_figure
+
+    data = scene_data(seq_dir, m)
+    fig = view_figure(data, rows, K, size)
+    notes = []
+    if data.mesh is None:
+        notes.append("no mesh.ply (export did not run or failed)")
+    elif data.mesh_triangles_in > len(data.mesh[1]):
+        notes.append(f"mesh decimated from {data.mesh_triangles_in} to {len(data.mesh[1])} "
+                     "triangles (open3d quadric decimation, vertex colours kept)")
+    if data.points is None:
+        notes.append("no static_gaussians.ply")
+    elif data.points_in > len(data.points[0]):
+        notes.append(f"every k-th of {data.points_in} Gaussians shown ({len(data.points[0])})")
+    return ("<h2>3D view</h2>" + _figure_html(fig, DIV_ID, LINK_CAMERAS_JS)
+            + '<p class="note">Drag to rotate (both scenes turn together), scroll to zoom, '
+            "right-drag to pan; click a legend entry to hide or show that layer in both scenes "
+            "(double-click: only that layer). Ground truth is drawn in the map's frame (the "
+            "inverse of the ATE's SE(3) alignment)"
+            + (". " + "; ".join(html.escape(n) for n in notes) if notes else "") + ".</p>")
+
+
+def _lens_section(seq_dir: Path, page_dir: Path, rows: list[dict], cfg: EndoMDConfig,
+                  store) -> str:
+    from endomd_batch.evaluate.groundtruth import default_gt_dir, read_labels
+    from endomd_batch.report.lens import (
+        lens_timeline,
+        timeline_figure,
+        write_lens_strip,
+        write_timeline_csv,
+    )
+
+    labels = None
+    if store is not None:
+        gt_dir = default_gt_dir(store.attrs, seq_dir.name)
+        if gt_dir is not None and (gt_dir / "labels.csv").is_file():
+            labels = read_labels(gt_dir / "labels.csv")
+    tl = lens_timeline(seq_dir, rows, cfg, labels)
+    write_timeline_csv(tl, page_dir / "lens_timeline.csv")
+    out = ["<h2>Lens timeline</h2>",
+           _figure_html(timeline_figure(tl, f"{seq_dir.name}: where the view was dirty"),
+                        "lens-timeline"),
+           f'<p class="note">Top: share of the image the exported transient mask covers '
+           f"(α^t ≥ {tl.threshold:g}, transient/NNNN.exr)"
+           + ("; the lens channel's share alike" if tl.lens is not None else "")
+           + ". Middle: ρ_t and τ_ρ. Bottom: the gate. Shaded: gate closed (red)"
+           + ("; flushes from the ground-truth labels (blue)" if tl.flush is not None
+              else "; no ground-truth labels, so no flush intervals")
+           + '. Numbers: <a href="lens_timeline.csv">lens_timeline.csv</a>.</p>']
+    shown = write_lens_strip(seq_dir, store, tl, cfg.evaluation.strip_frames,
+                             page_dir / "lens_strip.png") if store is not None else []
+    if shown:
+        cap = ("Observed frames at the moments of most mask coverage (at least a few frames "
+               "apart), the transient mask tinted green (opacity 0.6·α^t, outlined where "
+               f"α^t ≥ {tl.threshold:g})" + ("; blue outline: lens evidence"
+                                             if tl.lens is not None else "") + ".")
+        out.append(f'<figure><img src="lens_strip.png" alt="{html.escape(cap)}">'
+                   f'<figcaption class="note">{html.escape(cap)}</figcaption></figure>')
+    else:
+        (page_dir / "lens_strip.png").unlink(missing_ok=True)
+        out.append('<p class="note">No frame has any transient-mask coverage'
+                   + ("" if store is not None else " (or no frames.h5 to show)") + ".</p>")
+    return "\n".join(out)
+
+
+def sequence_page(seq_dir: Path, page_dir: Path, state: SequenceState | None = None) -> Path:
+    from endomd_batch.data.framestore import FrameStore
+    from endomd_batch.export.frames_csv import read_frames_csv
+
     m = read_metrics(seq_dir / METRICS_NAME)
+    cfg = run_config(seq_dir)
+    rows = read_frames_csv(seq_dir / "frames.csv")
     figs = []
     for name, caption in FIGURES:
         src = seq_dir / PLOTS_DIR / name
@@ -123,40 +264,74 @@ def sequence_page(seq_dir: Path, page_dir: Path) -> Path:
             figs.append(f'<figure><img src="{name}" alt="{html.escape(caption)}">'
                         f'<figcaption class="note">{html.escape(caption)}</figcaption></figure>')
     sid = html.escape(seq_dir.name)
-    body = (f'<p><a href="../index.html">← cohort</a></p><h1>Sequence {sid}</h1>\n'
-            + "\n".join(figs)
+    store_path = seq_dir / "frames.h5"
+    store = FrameStore(store_path) if store_path.is_file() else None
+    try:
+        K, size = (store.K, (store.width, store.height)) if store is not None else (None, None)
+        view = _view3d_section(seq_dir, m, rows, K, size)
+        lens = _lens_section(seq_dir, page_dir, rows, cfg, store)
+    finally:
+        if store is not None:
+            store.close()
+    failed = (f'<p class="error"><b>{"FAILED" if state.failed else "Not finished"}</b> — '
+              f"{html.escape(state.message)}</p>" if state is not None else "")
+    body = (f'<p><a href="../index.html">← cohort</a></p><h1>Sequence {sid}</h1>\n' + failed
+            + view + colours_note(cfg) + lens + "<h2>Figures</h2>" + "\n".join(figs)
             + "<h2>Metrics</h2>" + _metrics_table(m)
             + '<p class="note">All figures: <code>metrics.json</code> in the sequence folder.</p>')
     page = page_dir / "index.html"
-    write_text_atomic(page, _page(f"{seq_dir.name} — endomd-batch", body))
+    write_text_atomic(page, _page(f"{seq_dir.name} — endomd-batch", body,
+                                  script=f"../{PLOTLY_JS}"))
     return page
 
 
 def write_report(output_root: Path, make_plots: bool = True) -> Path:
-    """Build `<output_root>/report/` from the evaluated sequences; returns index.html's path."""
+    """Build `<output_root>/report/` from the evaluated sequences and the ledger's failures;
+    returns index.html's path."""
     output_root = Path(output_root)
     dirs = sequence_dirs(output_root)
-    if not dirs:
+    states, ledger_problem = ledger_states(output_root)
+    if not dirs and not states:
         raise InputError(f"no */{METRICS_NAME} under the output root: run evaluate first",
                          output_root)
-    write_summary(output_root)
-    rows = summary_rows(output_root)
     report = output_root / REPORT_DIR
+    report.mkdir(parents=True, exist_ok=True)
+    write_plotly_js(report)
+    rows = []
+    if dirs:
+        write_summary(output_root)
+        rows = summary_rows(output_root)
+        shutil.copyfile(output_root / "summary.csv", report / "summary.csv")
+    thumbs = set()
     for d in dirs:
         if make_plots:
             sequence_plots(d, metrics=json.loads((d / METRICS_NAME).read_text()))
-        (report / d.name).mkdir(parents=True, exist_ok=True)
-        sequence_page(d, report / d.name)
-    body = (f"<h1>Cohort {html.escape(output_root.name)}: {len(rows)} sequences</h1>"
-            "<h2>Results (the paper's Table 1 columns first)</h2>" + _cohort_table(rows)
-            + '<p class="note">PSNR / SSIM / LPIPS: composite vs observed frame; RMSE: static '
+        page_dir = report / d.name
+        page_dir.mkdir(parents=True, exist_ok=True)
+        if (d / "mesh.ply").is_file():
+            write_thumbnails(d / "mesh.ply", page_dir)
+            thumbs.add(d.name)
+        else:
+            for v in VIEWS:
+                (page_dir / f"thumb_{v}.png").unlink(missing_ok=True)
+        sequence_page(d, page_dir, states.get(d.name))
+    n_failed = sum(st.failed for st in states.values())
+    body = (f"<h1>Cohort {html.escape(output_root.name)}: {len(rows)} sequences evaluated"
+            + (f", {n_failed} failed" if n_failed else "") + "</h1>"
+            + (f'<p class="error">The job ledger could not be read: {html.escape(ledger_problem)}'
+               "</p>" if ledger_problem else "")
+            + "<h2>Results (the paper's Table 1 columns first)</h2>"
+            + _cohort_table(rows, states, thumbs)
+            + '<p class="note">Thumbnails: mesh.ply from three fixed views along its principal '
+            "axes (side: across its length; top; end: down its length), ray-cast on the CPU; "
+            "a failed sequence shows its error from the job ledger. "
+            "PSNR / SSIM / LPIPS: composite vs observed frame; RMSE: static "
             "depth render at the estimated poses vs observed depth; ATE: camera centres after "
             "SE(3) Umeyama alignment; std: sample standard deviation over sequences; n/a: not "
             "available (the reason is in the sequence's metrics). "
-            '<a href="summary.csv">summary.csv</a></p>')
-    if is_ablation(rows):
+            + ('<a href="summary.csv">summary.csv</a>' if dirs else "") + "</p>")
+    if rows and is_ablation(rows):
         body += "<h2>Ablation (the paper's Table 2 layout)</h2>" + _ablation_table(rows)
-    shutil.copyfile(output_root / "summary.csv", report / "summary.csv")
     index = report / "index.html"
     write_text_atomic(index, _page(f"{output_root.name} — endomd-batch report", body))
     return index

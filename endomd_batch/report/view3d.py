@@ -1,0 +1,263 @@
+"""The interactive 3D view of one sequence (plotly, WebGL): two linked scenes side by side.
+
+Left: `mesh.ply` (decimated with open3d's quadric decimation to at most `max_triangles`, vertex
+colours kept) — fused from the *lit* static renders, so its colours are what the scope saw.
+Right: the centres of `static_gaussians.ply` coloured by their stored colour 0.5 + C0·f_dc — the
+*albedo* when the light model is on (`render.light_*`). Both: the estimated trajectory, the
+ground truth brought into the estimate's frame by the inverse of the ATE's Umeyama alignment,
+markers for gate-closed, relocalized, re-anchored and lost frames, and keyframe frusta. Every
+layer is a legend entry (click to hide or show it in both scenes); dragging one scene turns the
+other with it (a few lines of JS on plotly's relayout event).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from endomd_batch.export.tum import read_tum
+
+MAX_TRIANGLES = 60_000
+MAX_POINTS = 60_000
+# see-through by default: the scope moves inside the tube, so an opaque mesh hides the path
+MESH_OPACITY = 0.5
+DIV_ID = "view3d"
+
+
+@dataclass
+class SceneData:
+    mesh: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # vertices, triangles, colours
+    mesh_triangles_in: int  # before decimation
+    points: tuple[np.ndarray, np.ndarray] | None  # Gaussian centres, albedo colours in [0, 1]
+    points_in: int  # Gaussians in the PLY
+    est: np.ndarray  # (N, 3) estimated camera centres (the map's frame)
+    frames: list[int]  # frame index per row of est
+    gt: np.ndarray | None  # (M, 3) ground-truth centres in the map's frame
+    poses: dict[int, np.ndarray]  # frame → camera-to-world
+
+
+def decimated_mesh(path: Path, max_triangles: int = MAX_TRIANGLES):
+    """(vertices, triangles, colours) of mesh.ply with at most max_triangles; triangles before."""
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    n_in = len(mesh.triangles)
+    if n_in > max_triangles:
+        mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(max_triangles))
+        mesh.remove_unreferenced_vertices()
+    v = np.asarray(mesh.vertices, np.float64)
+    t = np.asarray(mesh.triangles, np.int64)
+    c = np.asarray(mesh.vertex_colors, np.float64)
+    if c.shape != v.shape:
+        c = np.full_like(v, 0.7)
+    return (v, t, np.clip(c, 0, 1)), n_in
+
+
+def gaussian_points(path: Path, max_points: int = MAX_POINTS):
+    """Centres and stored colours (0.5 + C0·f_dc, clipped to [0, 1]) of a 3DGS PLY, every k-th
+    Gaussian when it holds more than max_points (deterministic)."""
+    from endomd_batch.splat.ply import read_ply
+
+    g = read_ply(path)
+    means = g.means.double().numpy()
+    colors = g.colors.double().clamp(0, 1).numpy()
+    n = len(means)
+    if n > max_points:
+        keep = np.linspace(0, n - 1, max_points).round().astype(np.int64)
+        means, colors = means[keep], colors[keep]
+    return (means, colors), n
+
+
+def gt_in_map_frame(out_dir: Path, metrics: dict, ts_e: np.ndarray,
+                    P: np.ndarray) -> np.ndarray | None:
+    """Ground-truth camera centres in the estimate's (= the map's) frame: T⁻¹·gt with T the
+    evaluation's Umeyama alignment gt ≈ T·est (metrics.json), computed here if metrics lack it."""
+    from endomd_batch.evaluate.trajectory import associate, ate
+
+    gt_path = out_dir / "trajectory_gt.txt"
+    if not gt_path.is_file():
+        return None
+    ts_g, Q = read_tum(gt_path)
+    T = (metrics.get("trajectory") or {}).get("alignment_gt_from_est")
+    if T is None:
+        i_e, i_g = associate(ts_e, ts_g)
+        if len(i_e) < 3:
+            return None
+        T = ate(P[i_e], Q[i_g]).alignment
+    Ti = np.linalg.inv(np.asarray(T, np.float64))
+    return Q[:, :3, 3] @ Ti[:3, :3].T + Ti[:3, 3]
+
+
+def scene_data(out_dir: Path, metrics: dict, max_triangles: int = MAX_TRIANGLES,
+               max_points: int = MAX_POINTS) -> SceneData:
+    out_dir = Path(out_dir)
+    ts_e, P = read_tum(out_dir / "trajectory.txt")
+    mesh, n_tri = (decimated_mesh(out_dir / "mesh.ply", max_triangles)
+                   if (out_dir / "mesh.ply").is_file() else (None, 0))
+    pts, n_pts = (gaussian_points(out_dir / "static_gaussians.ply", max_points)
+                  if (out_dir / "static_gaussians.ply").is_file() else (None, 0))
+    frames = [int(round(t)) for t in ts_e]
+    return SceneData(mesh, n_tri, pts, n_pts, P[:, :3, 3], frames,
+                     gt_in_map_frame(out_dir, metrics, ts_e, P), dict(zip(frames, P)))
+
+
+def _hex(colors: np.ndarray) -> list[str]:
+    c = np.clip(np.asarray(colors) * 255 + 0.5, 0, 255).astype(np.uint8)
+    return [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in c]
+
+
+def frustum_lines(poses: list[np.ndarray], K: np.ndarray, width: int, height: int,
+                  depth: float) -> np.ndarray:
+    """(L, 3) polyline (NaN-separated) of camera frusta: apex to the four image corners at
+    `depth` along the optical axis, and the far rectangle."""
+    corners = np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]], float)
+    rays = corners @ np.linalg.inv(K).T * depth
+    segs = []
+    nan = np.full((1, 3), np.nan)
+    for T in poses:
+        c = T[:3, 3]
+        far = rays @ T[:3, :3].T + c
+        for q in far:
+            segs += [c[None], q[None], nan]
+        segs += [far, far[:1], nan]
+    return np.concatenate(segs) if segs else np.zeros((0, 3))
+
+
+def _default_camera(data: SceneData, pts: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    ratio: np.ndarray) -> dict:
+    """Look at the map from the side, across its longest axis, with the first frame's image-up
+    (−y of the camera; OpenCV convention) pointing up; plotly wants the eye in the scene box's
+    units (data offset / range · aspect ratio)."""
+    c = pts - pts.mean(0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    long_axis = vt[0]
+    up = -data.poses[data.frames[0]][:3, 1]
+    side = np.cross(long_axis, up)
+    if np.linalg.norm(side) < 1e-6:
+        side = vt[1]
+    side = side / np.linalg.norm(side)
+    d = side + 0.35 * up
+    box = d / (hi - lo) * ratio
+    box = 1.6 * box / np.linalg.norm(box)
+    up_box = up / (hi - lo) * ratio
+    return dict(eye=dict(x=float(box[0]), y=float(box[1]), z=float(box[2])),
+                up=dict(x=float(up_box[0]), y=float(up_box[1]), z=float(up_box[2])))
+
+
+def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
+                size: tuple[int, int] | None):
+    """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    fig = make_subplots(rows=1, cols=2, specs=[[{"type": "scene"}, {"type": "scene"}]],
+                        horizontal_spacing=0.01, subplot_titles=(
+                            "mesh.ply — lit colours (as the scope saw)",
+                            "Gaussian centres — stored colour (albedo)"))
+    f32 = np.float32
+    if data.mesh is not None:
+        v, t, c = data.mesh
+        fig.add_trace(go.Mesh3d(
+            x=v[:, 0].astype(f32), y=v[:, 1].astype(f32), z=v[:, 2].astype(f32),
+            i=t[:, 0].astype(np.int32), j=t[:, 1].astype(np.int32), k=t[:, 2].astype(np.int32),
+            vertexcolor=_hex(c), name=f"mesh ({len(t)} triangles)", showlegend=True,
+            legendgroup="mesh", hoverinfo="skip", flatshading=False, opacity=MESH_OPACITY,
+            lighting=dict(ambient=0.7, diffuse=0.4, specular=0.0, roughness=1.0, fresnel=0.0)),
+            row=1, col=1)
+    if data.points is not None:
+        p, c = data.points
+        fig.add_trace(go.Scatter3d(
+            x=p[:, 0].astype(f32), y=p[:, 1].astype(f32), z=p[:, 2].astype(f32), mode="markers",
+            marker=dict(size=2, color=_hex(c)), name=f"Gaussian centres ({len(p)})",
+            legendgroup="gauss", hoverinfo="skip"), row=1, col=2)
+    layers = []  # (name, group, xyz, style) drawn in both scenes
+    layers.append(("estimated trajectory", "est", data.est,
+                   dict(mode="lines", line=dict(color="#1f77b4", width=5))))
+    if data.gt is not None:
+        layers.append(("ground truth (aligned)", "gt", data.gt,
+                       dict(mode="lines", line=dict(color="#333", width=4, dash="dash"))))
+    row_of = {int(r["frame"]): r for r in rows}
+    idx = {f: i for i, f in enumerate(data.frames)}
+
+    def pick(pred):
+        return [idx[f] for f in data.frames if f in row_of and pred(row_of[f])]
+
+    for name, group, pred, sym, color in (
+            ("gate closed", "closed", lambda r: r["gate"] == "0", "x", "#d62728"),
+            ("relocalized", "reloc", lambda r: r.get("path") == "relocalized"
+             or (r.get("relocalized") == "1" and r.get("path") != "reanchored"), "diamond",
+             "#2ca02c"),
+            ("re-anchored", "reanch", lambda r: r.get("path") == "reanchored", "square",
+             "#ff7f0e"),
+            ("lost", "lost", lambda r: r.get("path") == "lost", "circle-open", "#000")):
+        sel = pick(pred)
+        if sel:
+            layers.append((f"{name} ({len(sel)})", group, data.est[sel],
+                           dict(mode="markers", marker=dict(symbol=sym, size=5, color=color))))
+    kf = [data.poses[f] for f in data.frames if f in row_of and row_of[f].get("keyframe") == "1"]
+    if kf:
+        ext = [data.est]
+        if data.mesh is not None:
+            ext.append(data.mesh[0])
+        allp = np.concatenate(ext)
+        depth = 0.04 * float(np.linalg.norm(allp.max(0) - allp.min(0))) or 1.0
+        if K is None or size is None:
+            K, size = np.array([[1.0, 0, 1], [0, 1.0, 1], [0, 0, 1]]), (2, 2)
+        lines = frustum_lines(kf, K, size[0], size[1], depth)
+        layers.append((f"keyframe frusta ({len(kf)})", "kf", lines,
+                       dict(mode="lines", line=dict(color="#9467bd", width=2))))
+    for name, group, xyz, style in layers:
+        for col in (1, 2):
+            fig.add_trace(go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], name=name,
+                                       legendgroup=group, showlegend=col == 1,
+                                       hoverinfo="skip" if group == "kf" else "name", **style),
+                          row=1, col=col)
+    bounds = [data.est] + ([data.mesh[0]] if data.mesh is not None else []) + \
+             ([data.points[0]] if data.points is not None else [])
+    allp = np.concatenate(bounds)
+    lo, hi = allp.min(0), allp.max(0)
+    pad = 0.03 * (hi - lo).max()
+    lo, hi = lo - pad, hi + pad
+    ratio = (hi - lo) / (hi - lo).max()
+    axis = {n: dict(range=[float(lo[k]), float(hi[k])], title=f"{n} (mm)")
+            for k, n in enumerate("xyz")}
+    scene = dict(xaxis=axis["x"], yaxis=axis["y"], zaxis=axis["z"], aspectmode="manual",
+                 aspectratio=dict(x=float(ratio[0]), y=float(ratio[1]), z=float(ratio[2])),
+                 camera=_default_camera(data, allp, lo, hi, ratio))
+    buttons = []
+    if data.mesh is not None:
+        buttons = [dict(label=label, method="restyle", args=[{"opacity": op}, [0]])
+                   for label, op in (("mesh see-through", MESH_OPACITY), ("mesh opaque", 1.0))]
+    fig.update_layout(height=640, margin=dict(l=0, r=0, t=60, b=0),
+                      scene=scene, scene2=scene, template="plotly_white",
+                      updatemenus=[dict(type="buttons", direction="right", buttons=buttons,
+                                        x=0.0, y=1.09, xanchor="left", yanchor="bottom",
+                                        showactive=True)] if buttons else [],
+                      legend=dict(orientation="h", y=-0.02, itemclick="toggle",
+                                  itemdoubleclick="toggleothers", groupclick="togglegroup"))
+    return fig
+
+
+# Dragging one scene turns the other the same way (plotly links no 3D cameras by itself);
+# plotly's to_html(post_script=...) fills in {plot_id}.
+LINK_CAMERAS_JS = """
+(function () {
+  var gd = document.getElementById('{plot_id}');
+  if (!gd || !gd.on) { return; }
+  var busy = false;
+  gd.on('plotly_relayout', function (ev) {
+    if (busy) { return; }
+    var pairs = [['scene.camera', 'scene2.camera'], ['scene2.camera', 'scene.camera']];
+    for (var k = 0; k < pairs.length; k++) {
+      if (ev[pairs[k][0]]) {
+        var upd = {}; upd[pairs[k][1]] = ev[pairs[k][0]];
+        busy = true;
+        Plotly.relayout(gd, upd).then(function () { busy = false; }, function () { busy = false; });
+        return;
+      }
+    }
+  });
+})();
+"""
