@@ -17,8 +17,10 @@ def report(
     evaluate_missing: bool = typer.Option(
         True, help="Evaluate sequence folders that have outputs but no metrics.json yet."),
 ) -> None:
-    """Write <output_root>/report/index.html (cohort table, a page per sequence with plots)."""
+    """Write <output_root>/report/ (cohort table with mesh thumbnails, a page per sequence with
+    its 3D view, lens timeline and plots); prints the page to open and the folder's size."""
     from endomd_batch.evaluate.sequence import METRICS_NAME, evaluate_sequence
+    from endomd_batch.report.assets import folder_size, human_size
     from endomd_batch.report.html import write_report
 
     if not output_root.is_dir():
@@ -31,4 +33,8 @@ def report(
                     evaluate_sequence(d)
     with console.status("report…"):
         index = write_report(output_root)
-    console.print(str(index))
+    size, n_files = folder_size(index.parent)
+    # stdout: the page to open (a file:// URL opens in any browser, offline); stderr: the size
+    typer.echo(index.resolve().as_uri())
+    console.print(f"report folder {index.parent}: {human_size(size)} in {n_files} files "
+                  "(self-contained: copy or zip the folder as a whole)", soft_wrap=True)
