@@ -62,7 +62,7 @@ def main() -> None:
                                                height=1080, seed=7, flush_count=1, flush_frames=5))
         print(f"generated {args.frames} frames at 1350x1080 in {time.perf_counter() - t0:.1f} s")
     files = discover_sequence(seq)
-    pairs = list(zip(files.rgb, files.depth))
+    pairs = [(files.rgb[i], files.depth[i]) for i in files.frame_ids]
     workers = os.cpu_count() or 1
     settings = IngestSettings(width_px=args.width, height_px=args.height)
     # warm the page cache so that both measure decoding, not the disk

@@ -84,14 +84,14 @@ def test_pose_file_is_read_column_major(tmp_path):
 @pytest.mark.parametrize(
     "mutate, match",
     [
-        (lambda s: (s / "rgb" / "0002.png").unlink(), "missing RGB frames: 2"),
+        (lambda s: (s / "rgb" / "0002.png").unlink(), "missing RGB for frames 2 \\(1 of 5 selected\\)"),
         (lambda s: (s / "depth" / "0001_depth.tiff").unlink(), "missing depth for frames 1"),
         (lambda s: (s / "rgb" / "0001.png").write_bytes(b"\x89PNG garbage"), "corrupt"),
         (lambda s: (s / "depth" / "0003_depth.tiff").write_bytes(b"II*\x00 broken"), "corrupt"),
         (lambda s: (s / "pose.txt").write_text("1,0,0\n"), "expected 16 numbers"),
         (lambda s: (s / "pose.txt").write_text((",".join(["1"] * 16) + "\n") * 5), "not a rigid"),
         (lambda s: (s / "pose.txt").write_text("a" + (s / "pose.txt").read_text()[1:]), "not a number"),
-        (lambda s: (s / "pose.txt").write_text("\n".join((s / "pose.txt").read_text().splitlines()[:3])), "has 3 poses but the sequence has 5"),
+        (lambda s: (s / "pose.txt").write_text("\n".join((s / "pose.txt").read_text().splitlines()[:3])), "has 3 poses: no pose for frames 3, 4"),
         (lambda s: [p.unlink() for p in (s / "depth").iterdir()], "has no depth"),
     ],
 )

@@ -59,7 +59,6 @@ def test_depth_remap_does_not_blend_across_edges():
     t = build_remap(intr, pin)
     depth = np.full((128, 160), 20.0, np.float32)
     depth[:, 80:] = 60.0  # a depth step
-    valid = np.ones_like(depth, bool)
-    out, ok = remap_depth(depth, valid, t, edge_rel_tol=0.02)
+    out, ok = remap_depth(depth, t, edge_rel_tol=0.02)
     vals = np.unique(np.round(out[ok], 4))
     assert set(vals) <= {20.0, 60.0}  # no in-between values at the step

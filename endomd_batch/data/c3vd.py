@@ -6,6 +6,7 @@ Layouts, encodings and conventions: ../shared/docs/c3vdv2-format.md §2–4.
 from __future__ import annotations
 
 import re
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,6 @@ from endomd_batch.errors import InputError
 # v2: rgb/NNNN.png, depth/NNNN_depth.tiff, occlusions/NNNN_occlusion.png
 _V2_RGB = re.compile(r"^(\d+)\.png$", re.IGNORECASE)
 _V2_DEPTH = re.compile(r"^(\d+)_depth\.tiff?$", re.IGNORECASE)
-_V2_OCCL = re.compile(r"^(\d+)_occlusion\.(png|tiff?)$", re.IGNORECASE)
 # v1: NNNN_color.png (or unpadded N_color.png), NNNN_depth.tiff
 _V1_RGB = re.compile(r"^(\d+)_color\.png$", re.IGNORECASE)
 
@@ -26,18 +26,27 @@ RIGIDITY_TOL = 1e-3  # max |RᵀR − I| and |det R − 1| for a pose to count a
 
 @dataclass(frozen=True)
 class SequenceFiles:
-    """The files of one sequence, one entry per frame, ordered by frame index."""
+    """The frame files found in one sequence folder, by original frame index.
+
+    Nothing here says the frames are contiguous or pair up: a partial download or a subsampled
+    copy holds only some of them. `ingest.select_frames` checks the frames a range selects.
+    """
 
     root: Path
     layout: str  # "c3vdv2" or "c3vd_v1"
-    frame_ids: tuple[int, ...]
-    rgb: tuple[Path, ...]
-    depth: tuple[Path, ...]
-    occlusion: tuple[Path, ...] | None
+    rgb: dict[int, Path]
+    depth: dict[int, Path]
+    rgb_dir: Path
+    depth_dir: Path
     pose_path: Path | None
 
+    @property
+    def frame_ids(self) -> tuple[int, ...]:
+        """Indices of the frames that have an RGB image, ascending."""
+        return tuple(sorted(self.rgb))
+
     def __len__(self) -> int:
-        return len(self.frame_ids)
+        return len(self.rgb)
 
 
 def _index_files(folder: Path, pattern: re.Pattern[str]) -> dict[int, Path]:
@@ -62,18 +71,8 @@ def _unwrap(seq_dir: Path) -> Path:
     return seq_dir
 
 
-def _check_contiguous(ids: list[int], what: str, folder: Path) -> None:
-    if not ids:
-        return
-    expected = set(range(ids[0], ids[-1] + 1))
-    missing = sorted(expected - set(ids))
-    if missing:
-        shown = ", ".join(str(m) for m in missing[:5]) + (" …" if len(missing) > 5 else "")
-        raise InputError(f"missing {what} frames: {shown}", folder)
-
-
 def discover_sequence(seq_dir: str | Path) -> SequenceFiles:
-    """Find the frames of a C3VDv2 or C3VD v1 sequence folder and check they pair up."""
+    """Index the RGB and depth frames of a C3VDv2 or C3VD v1 sequence folder."""
     seq_dir = Path(seq_dir)
     if not seq_dir.exists():
         raise InputError("sequence folder not found", seq_dir)
@@ -84,13 +83,11 @@ def discover_sequence(seq_dir: str | Path) -> SequenceFiles:
         layout = "c3vdv2"
         rgb = _index_files(seq_dir / "rgb", _V2_RGB)
         depth = _index_files(seq_dir / "depth", _V2_DEPTH)
-        occl = _index_files(seq_dir / "occlusions", _V2_OCCL)
         rgb_dir, depth_dir = seq_dir / "rgb", seq_dir / "depth"
     else:
         layout = "c3vd_v1"
         rgb = _index_files(seq_dir, _V1_RGB)
         depth = _index_files(seq_dir, _V2_DEPTH)
-        occl = _index_files(seq_dir, _V2_OCCL)
         rgb_dir = depth_dir = seq_dir
     if not rgb:
         raise InputError(
@@ -102,30 +99,20 @@ def discover_sequence(seq_dir: str | Path) -> SequenceFiles:
             "poses only; the SLAM needs RGB-D)",
             seq_dir,
         )
-    ids = sorted(rgb)
-    _check_contiguous(ids, "RGB", rgb_dir)
-    missing_depth = [i for i in ids if i not in depth]
-    if missing_depth:
-        shown = ", ".join(str(m) for m in missing_depth[:5])
-        raise InputError(f"missing depth for frames {shown}", depth_dir)
-    extra_depth = sorted(set(depth) - set(ids))
-    if extra_depth:
-        raise InputError(f"depth frame {extra_depth[0]} has no RGB frame", depth_dir)
     pose = seq_dir / "pose.txt"
-    occlusion = tuple(occl[i] for i in ids) if all(i in occl for i in ids) else None
     return SequenceFiles(
         root=seq_dir,
         layout=layout,
-        frame_ids=tuple(ids),
-        rgb=tuple(rgb[i] for i in ids),
-        depth=tuple(depth[i] for i in ids),
-        occlusion=occlusion,
+        rgb=rgb,
+        depth=depth,
+        rgb_dir=rgb_dir,
+        depth_dir=depth_dir,
         pose_path=pose if pose.is_file() else None,
     )
 
 
-def read_poses(path: str | Path, n_frames: int | None = None) -> np.ndarray:
-    """pose.txt → (N, 4, 4) camera-to-world in mm.
+def read_poses(path: str | Path) -> np.ndarray:
+    """pose.txt → (N, 4, 4) camera-to-world in mm; line i is frame i's pose.
 
     Each line holds 16 numbers (comma or space separated), the matrix in column-major order; a
     leading timestamp (17 numbers) is accepted and dropped. Every matrix must be rigid.
@@ -152,8 +139,6 @@ def read_poses(path: str | Path, n_frames: int | None = None) -> np.ndarray:
         if not all(np.isfinite(vals)):
             raise InputError(f"line {lineno}: non-finite value", path)
         rows.append(vals)
-    if n_frames is not None and len(rows) != n_frames:
-        raise InputError(f"has {len(rows)} poses but the sequence has {n_frames} frames", path)
     if not rows:
         raise InputError("no poses", path)
     # column-major: reshape row-major gives the transpose (doc §4)
@@ -188,17 +173,59 @@ def read_bytes(path: Path) -> bytes:
         raise InputError(f"cannot read ({exc.strerror})", path) from None
 
 
-def decode_rgb(data: bytes, path: Path) -> np.ndarray:
-    """PNG bytes → (H, W, 3) uint8 RGB."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+class _QuietOpenCV:
+    """OpenCV's log level is SILENT while any of our decodes runs (re-entrant, thread-safe).
+
+    OpenCV's decoders write warnings from C++ straight to stderr: libtiff's "ASCII value for
+    tag ImageDescription contains null byte" for every real C3VD depth TIFF, "PNG input buffer
+    is incomplete" before a truncated PNG returns None. We report a file that fails to decode
+    ourselves, in one line; a warning about a file that decodes is not the user's business.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._depth = 0
+        self._saved = 0
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._depth == 0:
+                self._saved = cv2.utils.logging.getLogLevel()
+                cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+            self._depth += 1
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._depth -= 1
+            if self._depth == 0:
+                cv2.utils.logging.setLogLevel(self._saved)
+
+
+quiet_opencv = _QuietOpenCV()
+
+
+def imdecode(data: bytes, flags: int) -> np.ndarray | None:
+    """cv2.imdecode without OpenCV's log lines; None when the bytes do not decode."""
+    with quiet_opencv:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+
+
+def decode_bgr(data: bytes, path: Path) -> np.ndarray:
+    """PNG bytes → (H, W, 3) uint8 in OpenCV's BGR order."""
+    img = imdecode(data, cv2.IMREAD_COLOR)
     if img is None:
         raise InputError("corrupt or unreadable image", path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
+
+
+def decode_rgb(data: bytes, path: Path) -> np.ndarray:
+    """PNG bytes → (H, W, 3) uint8 RGB."""
+    return cv2.cvtColor(decode_bgr(data, path), cv2.COLOR_BGR2RGB)
 
 
 def decode_depth_raw(data: bytes, path: Path) -> np.ndarray:
     """16-bit grey TIFF bytes → (H, W) uint16 raw depth code."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    img = imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError("corrupt or unreadable depth image", path)
     if img.ndim != 2:
@@ -208,12 +235,14 @@ def decode_depth_raw(data: bytes, path: Path) -> np.ndarray:
     return img
 
 
-def depth_code_to_mm(code: np.ndarray, depth_max_mm: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
-    """C3VD depth code → (z in mm as float32 with 0 where invalid, valid mask).
+def depth_code_to_mm(code: np.ndarray, depth_max_mm: float = 100.0) -> np.ndarray:
+    """C3VD depth code → z in mm (float32), 0 where invalid: a depth is valid iff it is > 0.
 
     z_mm = code / 65535 · 100; code 0 (no hit, corner mask) and 65535 (clipped) are invalid.
     """
-    valid = (code > 0) & (code < 65535)
-    z = code.astype(np.float32) * np.float32(depth_max_mm / 65535.0)
-    z[~valid] = 0.0
-    return z, valid
+    scale = np.float32(depth_max_mm / 65535.0)
+    z = np.multiply(code, scale, dtype=np.float32)
+    # code 65535 → 0 in one pass: every smaller code maps below the midpoint of the top two
+    top = (float(np.float32(65534) * scale) + float(np.float32(65535) * scale)) / 2
+    cv2.threshold(z, top, 0.0, cv2.THRESH_TOZERO_INV, dst=z)
+    return z

@@ -14,10 +14,11 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import h5py
 import numpy as np
 
@@ -66,11 +67,49 @@ class FrameRange:
             )
         return self
 
-    def select(self, n: int) -> list[int]:
-        return list(range(self.start, n if self.stop is None else min(self.stop, n), self.stride))
-
     def to_dict(self) -> dict[str, int | None]:
         return {"start": self.start, "stop": self.stop, "stride": self.stride}
+
+
+def _named(ids: list[int], of: int) -> str:
+    shown = ", ".join(str(i) for i in ids[:5]) + (" …" if len(ids) > 5 else "")
+    return f"{shown} ({len(ids)} of {of} selected)"
+
+
+def select_frames(files: c3vd.SequenceFiles, frames: FrameRange | None,
+                  n_poses: int | None) -> list[int]:
+    """The original indices of the frames to ingest; each must have its RGB, depth and pose.
+
+    Ranges count original frame indices, so a folder holding only some frames of a recording
+    (a partial download, every 30th frame) keeps them. Without a range: from the first to the
+    last frame present, at the folder's own stride (the gcd of the gaps between the frame
+    numbers present: 1 for a full recording, 30 for every 30th frame). A range's stop is clipped
+    to the recording's length (its last frame present or, when longer, its pose file); stop None
+    means through the last frame present.
+    """
+    present = list(files.frame_ids)
+    if frames is None:
+        stride = int(np.gcd.reduce(np.diff(present))) if len(present) > 1 else 1
+        frames = FrameRange(present[0], present[-1] + 1, stride)
+    length = max(present[-1] + 1, n_poses or 0)
+    stop = present[-1] + 1 if frames.stop is None else min(frames.stop, length)
+    ids = list(range(frames.start, stop, frames.stride))
+    if not ids:
+        raise InputError(
+            f"frame range {frames.start}:{frames.stop}:{frames.stride} selects no frames "
+            f"(frames present: {present[0]}–{present[-1]})", files.root)
+    missing_rgb = [i for i in ids if i not in files.rgb]
+    if missing_rgb:
+        raise InputError(f"missing RGB for frames {_named(missing_rgb, len(ids))}", files.rgb_dir)
+    missing_depth = [i for i in ids if i not in files.depth]
+    if missing_depth:
+        raise InputError(f"missing depth for frames {_named(missing_depth, len(ids))}",
+                         files.depth_dir)
+    if n_poses is not None and ids[-1] >= n_poses:
+        no_pose = [i for i in ids if i >= n_poses]
+        raise InputError(f"has {n_poses} poses: no pose for frames {_named(no_pose, len(ids))}",
+                         files.pose_path)
+    return ids
 
 
 @dataclass(frozen=True)
@@ -142,14 +181,11 @@ def ingest_sequence(
     if not intr_path.is_file():
         raise InputError("camera intrinsics not found (pass --intrinsics)", intr_path)
     intr_native = read_intrinsics(intr_path)
-    frames = (frames or FrameRange()).checked()
-    positions = frames.select(len(files))
-    if not positions:
-        raise InputError(f"frame range selects no frames of {len(files)}", seq_dir)
+    if frames is not None:
+        frames = frames.checked()
+    poses_all = None if files.pose_path is None else c3vd.read_poses(files.pose_path)
+    ids = select_frames(files, frames, None if poses_all is None else len(poses_all))
     sequence_id = sequence_id or files.root.name
-    poses_all = None
-    if files.pose_path is not None:
-        poses_all = c3vd.read_poses(files.pose_path, len(files))
     if tags is None:
         sheet = find_summary_sheet(files.root.parent)
         tags = ()
@@ -157,82 +193,80 @@ def ingest_sequence(
             info = read_summary_sheet(sheet).get(sequence_id)
             tags = info.tags if info else ()
 
-    used = [f for i in positions for f in (files.rgb[i], files.depth[i])]
+    used = [f for i in ids for f in (files.rgb[i], files.depth[i])]
     params = {
         "settings": settings.model_dump(mode="json"),
-        "frames": frames.to_dict(),
+        # the range as given (no range: the default's), as before; /frame_index holds the frames
+        "frames": (frames or FrameRange()).to_dict(),
         "intrinsics": intr_native.to_dict(),
         "schema_version": SCHEMA_VERSION,
     }
     fp_files = used + ([files.pose_path] if files.pose_path else [])
     fingerprint = _fingerprint(fp_files, params)
     if not force and store_path.is_file() and _store_fingerprint(store_path) == fingerprint:
-        n = len(positions)
+        n = len(ids)
         return IngestResult(store_path, True, n, time.perf_counter() - t0)
-
-    # First frame fixes the source size; a few evenly spaced frames give the corner mask.
-    first = c3vd.decode_rgb(c3vd.read_bytes(files.rgb[positions[0]]), files.rgb[positions[0]])
-    src_h, src_w = first.shape[:2]
-    intr = _match_intrinsics(intr_native, src_w, src_h, intr_path)
-    k = min(settings.fov_mask_frames, len(positions))
-    sample = [positions[int(j)] for j in np.linspace(0, len(positions) - 1, k).round()]
-    samples = [first] + [
-        c3vd.decode_rgb(c3vd.read_bytes(files.rgb[i]), files.rgb[i]) for i in sample[1:]
-    ]
-    for i, img in zip(sample[1:], samples[1:]):
-        if img.shape != first.shape:
-            raise InputError(f"frame size {img.shape[1]}x{img.shape[0]} differs from {src_w}x{src_h}", files.rgb[i])
-    valid_src = corner_mask(samples, settings.fov_mask_threshold)
-    pinhole = fit_pinhole(intr, settings.width_px, settings.height_px, valid_src,
-                          settings.fov_margin_px)
-    tables = build_remap(intr, pinhole, valid_src)
-
-    workers = settings.workers or (os.cpu_count() or 1)
-    writer_holder: list[FrameStoreWriter] = []
-
-    def work(i: int) -> tuple[tuple[bytes, ...], bytes, bytes]:
-        rgb_b = c3vd.read_bytes(files.rgb[i])
-        dep_b = c3vd.read_bytes(files.depth[i])
-        return (
-            _process_frame(rgb_b, dep_b, files.rgb[i], files.depth[i], (src_w, src_h), tables,
-                           settings, writer_holder[0]),
-            hashlib.blake2b(rgb_b, digest_size=16).digest(),
-            hashlib.blake2b(dep_b, digest_size=16).digest(),
-        )
 
     content = hashlib.blake2b(digest_size=32)
     content.update(intr_path.read_bytes())
     if files.pose_path is not None:
         content.update(files.pose_path.read_bytes())
+    workers = settings.workers or (os.cpu_count() or 1)
+    # A few evenly spaced frames give the corner mask; they are decoded once, first, and kept
+    # for the main pass. The pool decodes ahead while the mask and the remap tables are made.
+    k = min(settings.fov_mask_frames, len(ids))
+    sample_ids = sorted({ids[int(j)] for j in np.linspace(0, len(ids) - 1, k).round()})
+    tables_ready: Future[_Geometry] = Future()
+
+    def work(i: int, sample: Future[_Decoded] | None) -> tuple[tuple[bytes, ...], bytes, bytes]:
+        d = sample.result() if sample is not None else _decode(files, i)
+        return _finish_frame(d, tables_ready.result(), settings, writer), d.rgb_hash, d.depth_hash
+
     with atomic_path(store_path) as tmp:
-        writer = FrameStoreWriter(tmp, len(positions), pinhole.width, pinhole.height,
+        writer = FrameStoreWriter(tmp, len(ids), settings.width_px, settings.height_px,
                                   settings.compression, settings.compression_level)
-        writer_holder.append(writer)
+        pending: deque[Future] = deque()
         try:
             with ThreadPoolExecutor(max_workers=workers) as pool:
-                pending: deque = deque()
-                it = iter(enumerate(positions))
-                done = 0
-                for pos, i in it:
-                    pending.append((pos, pool.submit(work, i)))
-                    if len(pending) >= 2 * workers:
-                        break
-                while pending:
-                    pos, fut = pending.popleft()
-                    chunks, hr, hd = fut.result()
-                    writer.write_encoded(pos, chunks)
-                    content.update(hr)
-                    content.update(hd)
-                    done += 1
-                    if progress is not None:
-                        progress(done, len(positions))
-                    nxt = next(it, None)
-                    if nxt is not None:
-                        pending.append((nxt[0], pool.submit(work, nxt[1])))
+                try:
+                    # queued first, so no worker waits for the tables before they are all taken
+                    samples = {i: pool.submit(_decode, files, i) for i in sample_ids}
+                    sample_list = list(samples.values())
+                    order = iter(ids)
+
+                    def submit_next() -> None:
+                        i = next(order, None)
+                        if i is not None:
+                            pending.append(pool.submit(work, i, samples.pop(i, None)))
+
+                    for _ in range(2 * workers):
+                        submit_next()
+                    try:
+                        geom = _geometry([f.result() for f in sample_list], intr_native,
+                                         intr_path, settings)
+                    except BaseException as exc:
+                        tables_ready.set_exception(exc)
+                        raise
+                    tables_ready.set_result(geom)
+                    del sample_list
+                    done = 0
+                    while pending:
+                        chunks, hr, hd = pending.popleft().result()
+                        writer.write_encoded(done, chunks)
+                        content.update(hr)
+                        content.update(hd)
+                        done += 1
+                        if progress is not None:
+                            progress(done, len(ids))
+                        submit_next()
+                finally:
+                    for f in pending:  # after an error: drop the frames not yet started
+                        f.cancel()
+            pinhole = geom.tables.pinhole
             writer.finish(
                 K=pinhole.K,
-                frame_index=np.asarray([files.frame_ids[i] for i in positions]),
-                poses=None if poses_all is None else poses_all[positions],
+                frame_index=np.asarray(ids),
+                poses=None if poses_all is None else poses_all[ids],
                 attrs={
                     "sequence_id": sequence_id,
                     "source_path": str(files.root.resolve()),
@@ -241,38 +275,71 @@ def ingest_sequence(
                     "input_fingerprint": fingerprint,
                     "input_content_hash": content.hexdigest(),
                     "ingest_params": params,
-                    "source_size": [src_w, src_h],
+                    "source_size": list(geom.source_size),
                 },
             )
         finally:
             writer.close()
-    return IngestResult(store_path, False, len(positions), time.perf_counter() - t0)
+    return IngestResult(store_path, False, len(ids), time.perf_counter() - t0)
 
 
-def _process_frame(
-    rgb_bytes: bytes,
-    depth_bytes: bytes,
-    rgb_path: Path,
-    depth_path: Path,
-    src_size: tuple[int, int],
-    tables: RemapTables,
-    settings: IngestSettings,
-    writer: FrameStoreWriter,
-) -> tuple[bytes, ...]:
-    rgb = c3vd.decode_rgb(rgb_bytes, rgb_path)
-    if (rgb.shape[1], rgb.shape[0]) != src_size:
-        raise InputError(
-            f"frame size {rgb.shape[1]}x{rgb.shape[0]} differs from {src_size[0]}x{src_size[1]}",
-            rgb_path,
-        )
-    code = c3vd.decode_depth_raw(depth_bytes, depth_path)
-    if code.shape != rgb.shape[:2]:
+@dataclass(frozen=True)
+class _Decoded:
+    """One frame's decoded source images and the hashes of their files' bytes."""
+
+    rgb_path: Path
+    bgr: np.ndarray  # (H, W, 3) uint8, OpenCV's channel order (the remap is per channel)
+    code: np.ndarray  # (H, W) uint16 raw depth code
+    rgb_hash: bytes
+    depth_hash: bytes
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    source_size: tuple[int, int]
+    tables: RemapTables
+
+
+def _decode(files: c3vd.SequenceFiles, i: int) -> _Decoded:
+    rgb_path, depth_path = files.rgb[i], files.depth[i]
+    rgb_b = c3vd.read_bytes(rgb_path)
+    dep_b = c3vd.read_bytes(depth_path)
+    bgr = c3vd.decode_bgr(rgb_b, rgb_path)
+    code = c3vd.decode_depth_raw(dep_b, depth_path)
+    if code.shape != bgr.shape[:2]:
         raise InputError(
             f"depth is {code.shape[1]}x{code.shape[0]} but its RGB frame is "
-            f"{rgb.shape[1]}x{rgb.shape[0]}",
+            f"{bgr.shape[1]}x{bgr.shape[0]}",
             depth_path,
         )
-    z, valid = c3vd.depth_code_to_mm(code, settings.depth_max_mm)
-    rgb_out = remap_rgb(rgb, tables)
-    depth_out, valid_out = remap_depth(z, valid, tables, settings.depth_edge_rel_tol)
+    return _Decoded(rgb_path, bgr, code, hashlib.blake2b(rgb_b, digest_size=16).digest(),
+                    hashlib.blake2b(dep_b, digest_size=16).digest())
+
+
+def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: Path,
+              settings: IngestSettings) -> _Geometry:
+    """Corner mask, pinhole and remap tables from the sampled frames (the first sets the size)."""
+    src_h, src_w = samples[0].bgr.shape[:2]
+    for d in samples[1:]:
+        _check_size(d, (src_w, src_h))
+    intr = _match_intrinsics(intr_native, src_w, src_h, intr_path)
+    valid_src = corner_mask([d.bgr for d in samples], settings.fov_mask_threshold)
+    pinhole = fit_pinhole(intr, settings.width_px, settings.height_px, valid_src,
+                          settings.fov_margin_px)
+    return _Geometry((src_w, src_h), build_remap(intr, pinhole, valid_src))
+
+
+def _check_size(d: _Decoded, size: tuple[int, int]) -> None:
+    h, w = d.bgr.shape[:2]
+    if (w, h) != size:
+        raise InputError(f"frame size {w}x{h} differs from {size[0]}x{size[1]}", d.rgb_path)
+
+
+def _finish_frame(d: _Decoded, geom: _Geometry, settings: IngestSettings,
+                  writer: FrameStoreWriter) -> tuple[bytes, ...]:
+    """Undistort one decoded frame and compress its chunks."""
+    _check_size(d, geom.source_size)
+    z = c3vd.depth_code_to_mm(d.code, settings.depth_max_mm)
+    rgb_out = cv2.cvtColor(remap_rgb(d.bgr, geom.tables), cv2.COLOR_BGR2RGB)
+    depth_out, valid_out = remap_depth(z, geom.tables, settings.depth_edge_rel_tol)
     return writer.encode(rgb_out, depth_out, valid_out)

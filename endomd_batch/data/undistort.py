@@ -103,10 +103,12 @@ class RemapTables:
     rgb_map_y: np.ndarray
     depth_map_x: np.ndarray  # float32 (H, W): source coordinates (bilinear sampling)
     depth_map_y: np.ndarray
-    depth_floor_x: np.ndarray  # float32 (H, W): integer-valued top-left neighbour
-    depth_floor_y: np.ndarray
-    depth_round_x: np.ndarray  # float32 (H, W): integer-valued nearest sample
-    depth_round_y: np.ndarray
+    # int16 (4·H, W, 2) source (x, y) of each target pixel's 2×2 block: the floor neighbour,
+    # then +x, +y, +xy (clipped to the last row/column, as a replicated border); and whether
+    # the floor neighbour lies inside the source (no block otherwise)
+    depth_block_xy: np.ndarray
+    depth_block_ok: np.ndarray  # bool (H, W)
+    depth_round_xy: np.ndarray  # int16 (H, W, 2): nearest source sample, -1 when outside
     inside: np.ndarray  # bool (H, W): target pixels whose source lies in the valid region
 
 
@@ -129,19 +131,24 @@ def build_remap(
     map_x = (su * prescale).astype(np.float32)
     map_y = (sv * prescale).astype(np.float32)
     W, H = omni.width, omni.height
-    f32 = np.float32
+    fx = np.clip(np.floor(su), -1, W - 1).astype(np.int16)
+    fy = np.clip(np.floor(sv), -1, H - 1).astype(np.int16)
+    x1 = np.minimum(fx + 1, W - 1).astype(np.int16)
+    y1 = np.minimum(fy + 1, H - 1).astype(np.int16)
+    block = np.concatenate([np.stack(c, axis=-1) for c in ((fx, fy), (x1, fy), (fx, y1), (x1, y1))])
+    rx = np.clip(np.rint(su), -1, W - 1).astype(np.int16)
+    ry = np.clip(np.rint(sv), -1, H - 1).astype(np.int16)
     return RemapTables(
         pinhole=pinhole,
         source_size=(W, H),
         rgb_prescale=prescale,
         rgb_map_x=map_x,
         rgb_map_y=map_y,
-        depth_map_x=su.astype(f32),
-        depth_map_y=sv.astype(f32),
-        depth_floor_x=np.clip(np.floor(su), -1, W - 1).astype(f32),
-        depth_floor_y=np.clip(np.floor(sv), -1, H - 1).astype(f32),
-        depth_round_x=np.clip(np.rint(su), -1, W - 1).astype(f32),
-        depth_round_y=np.clip(np.rint(sv), -1, H - 1).astype(f32),
+        depth_map_x=su.astype(np.float32),
+        depth_map_y=sv.astype(np.float32),
+        depth_block_xy=np.ascontiguousarray(block),
+        depth_block_ok=(fx >= 0) & (fy >= 0),
+        depth_round_xy=np.stack([rx, ry], axis=-1),
         inside=inside,
     )
 
@@ -159,41 +166,33 @@ def remap_rgb(rgb: np.ndarray, tables: RemapTables) -> np.ndarray:
     return out
 
 
-_KERNEL_2X2 = np.ones((2, 2), np.uint8)
-
-
 def remap_depth(
-    depth_mm: np.ndarray, valid: np.ndarray, tables: RemapTables, edge_rel_tol: float
+    z_mm: np.ndarray, tables: RemapTables, edge_rel_tol: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Undistort z-depth without blending across depth edges.
+    """Undistort z-depth (float32 mm, 0 where invalid) without blending across depth edges.
 
     Where all 4 source neighbours are valid and agree within `edge_rel_tol` (relative to the
     smallest), bilinear interpolation; otherwise the nearest sample if it is valid; else
-    invalid. The 2×2 minimum, maximum and all-valid test come from one erode/dilate of the
-    source (anchor top-left) sampled at the top-left neighbour; all sampling is cv2.remap
-    (nearest on integer coordinates is exact; bilinear weights are OpenCV's 1/32-px ones).
+    invalid. Everything is sampled at the target's resolution: one nearest-neighbour gather of
+    every target pixel's 2×2 source block gives the block's minimum, maximum and validity (a
+    valid depth is > 0), a second the nearest sample; the bilinear value is cv2.remap's
+    (OpenCV's 1/32-px weights). No full-resolution image is made besides `z_mm` itself.
     """
     t = tables
-    z = np.ascontiguousarray(depth_mm, dtype=np.float32)
-    v8 = valid.astype(np.uint8)
-    anchor = (0, 0)
-    zmin = cv2.erode(np.where(valid, z, np.float32(np.inf)), _KERNEL_2X2, anchor=anchor,
-                     borderType=cv2.BORDER_REPLICATE)
-    zmax = cv2.dilate(z, _KERNEL_2X2, anchor=anchor, borderType=cv2.BORDER_REPLICATE)
-    all_valid = cv2.erode(v8, _KERNEL_2X2, anchor=anchor, borderType=cv2.BORDER_REPLICATE)
+    h, w = t.inside.shape
 
-    def at(img, mx, my, interp):
-        return cv2.remap(img, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    def at(xy: np.ndarray) -> np.ndarray:
+        return cv2.remap(z_mm, xy, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0)
 
-    nn = cv2.INTER_NEAREST
-    lo = at(zmin, t.depth_floor_x, t.depth_floor_y, nn)
-    hi = at(zmax, t.depth_floor_x, t.depth_floor_y, nn)
-    smooth = (at(all_valid, t.depth_floor_x, t.depth_floor_y, nn) > 0) & (
-        (hi - lo) <= np.float32(edge_rel_tol) * lo)
-    bilinear = at(z, t.depth_map_x, t.depth_map_y, cv2.INTER_LINEAR)
-    near_ok = at(v8, t.depth_round_x, t.depth_round_y, nn) > 0
-    nearest = at(z, t.depth_round_x, t.depth_round_y, nn)
-    ok = (smooth | near_ok) & t.inside
+    b = at(t.depth_block_xy).reshape(4, h, w)
+    lo = np.minimum(np.minimum(b[0], b[1]), np.minimum(b[2], b[3]))
+    hi = np.maximum(np.maximum(b[0], b[1]), np.maximum(b[2], b[3]))
+    smooth = t.depth_block_ok & (lo > 0) & ((hi - lo) <= np.float32(edge_rel_tol) * lo)
+    bilinear = cv2.remap(z_mm, t.depth_map_x, t.depth_map_y, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    nearest = at(t.depth_round_xy)
+    ok = (smooth | (nearest > 0)) & t.inside
     out = np.where(smooth, bilinear, nearest)
     out[~ok] = 0.0
     return out.astype(np.float32, copy=False), ok
@@ -218,7 +217,8 @@ def corner_mask(rgb_samples: list[np.ndarray], threshold: int) -> np.ndarray:
     # fill holes: flood the background from the image border
     inv = (1 - mask).astype(np.uint8)
     nb, bl = cv2.connectedComponents(inv)
-    border_labels = set(np.unique(np.concatenate([bl[0], bl[-1], bl[:, 0], bl[:, -1]])))
-    holes = (inv == 1) & ~np.isin(bl, list(border_labels))
+    touches_border = np.zeros(nb, bool)
+    touches_border[np.concatenate([bl[0], bl[-1], bl[:, 0], bl[:, -1]])] = True
+    holes = (inv == 1) & ~touches_border[bl]
     mask[holes] = 1
     return mask.astype(bool)
