@@ -20,6 +20,7 @@ import torch
 from endomd_batch.atomic import write_bytes_atomic
 from endomd_batch.batch.stages import slam_config_hash
 from endomd_batch.config import EndoMDConfig
+from endomd_batch.faults import fault_point
 
 CHECKPOINT_DIR = "checkpoints"
 SCHEMA = 1
@@ -56,6 +57,7 @@ class CheckpointStore:
         buf = io.BytesIO()
         torch.save({"header": {**self.header, "n_processed": n_processed}, "state": state}, buf)
         path = self.dir / f"{n_processed:06d}.pt"
+        fault_point("checkpoint.save", path.name)  # fault-injection tests (disk filled here)
         write_bytes_atomic(path, buf.getvalue())
         for old in self.paths()[self.keep:]:
             old.unlink(missing_ok=True)

@@ -59,6 +59,7 @@ class SequenceOutcome:
     message: str = ""
     seconds: float = 0.0
     stages: dict[str, str] = field(default_factory=dict)  # stage → "done" / "skipped"
+    repairs: list[str] = field(default_factory=list)  # "slam redone: <file> missing", this run
 
 
 def _dotted_to_nested(overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -204,6 +205,8 @@ def summarize(ledger: Ledger, seq_ids: list[str]) -> list[SequenceOutcome]:
         o = by_seq[row.seq_id]
         o.stages[row.stage] = row.outcome if row.state in FINISHED else row.state
         o.seconds += row.seconds or 0.0
+        if row.repair and row.state in FINISHED:
+            o.repairs.append(f"{row.stage} {row.repair}")
         if row.state not in FINISHED:
             o.ok = False
             if row.state == FAILED and not o.message:

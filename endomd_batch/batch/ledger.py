@@ -4,7 +4,12 @@ It is the queue and the record at once: workers claim the next ready job in a wr
 (`BEGIN IMMEDIATE`, so two workers or two `process` commands never take the same one), heartbeat
 while they run it and write its outcome; a job left `running` by a dead worker (pid gone on this
 host, or heartbeat stale) goes back to pending. `events` is the append-only history (every claim,
-run, skip, failure and requeue) that `status` and the tests read.
+run, skip, failure and requeue) that `status` and the tests read. `outputs` holds what each
+finished job wrote (path relative to the sequence folder, size, sha256): a rerun and
+`status --verify` check the files against it.
+
+Schema 3 added `outputs` and `jobs.repair`; a schema-2 ledger is migrated when opened (its
+finished jobs have no output records yet: their next rerun records them).
 
 The file must live on a local disk of the host that writes it: SQLite's locking is not safe over
 network file systems, which is why the Ray executor writes it from the driver only.
@@ -22,10 +27,12 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from endomd_batch.batch.outputs import OutputRecord
 from endomd_batch.errors import EndoMDError, one_line
+from endomd_batch.faults import fault_point
 
 LEDGER_NAME = "ledger.sqlite"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 PENDING, RUNNING, DONE, FAILED, SKIPPED = "pending", "running", "done", "failed", "skipped"
 FINISHED = (DONE, SKIPPED)  # states that let the next stage of the sequence start
@@ -48,7 +55,14 @@ CREATE TABLE IF NOT EXISTS jobs (
     input_hash TEXT, config_hash TEXT,   -- of the last success: a rerun with equal ones skips
     n_frames INTEGER,
     spec TEXT NOT NULL,                  -- JSON JobSpec: what a worker needs to run it
+    repair TEXT,                         -- why the last run redid a finished job (damaged output)
     PRIMARY KEY (seq_id, stage)
+);
+CREATE TABLE IF NOT EXISTS outputs (     -- what the last success of a job wrote
+    seq_id TEXT NOT NULL, stage TEXT NOT NULL,
+    path TEXT NOT NULL,                  -- relative to the sequence's output folder
+    size INTEGER NOT NULL, sha256 TEXT NOT NULL,
+    PRIMARY KEY (seq_id, path)
 );
 CREATE TABLE IF NOT EXISTS runs (
     run_id TEXT PRIMARY KEY, host TEXT, pid INTEGER, executor TEXT,
@@ -80,6 +94,7 @@ class JobRow:
     config_hash: str | None
     n_frames: int | None
     spec: str
+    repair: str | None
 
 
 @dataclass(frozen=True)
@@ -92,6 +107,13 @@ class Claim:
     attempt: int
     input_hash: str | None
     config_hash: str | None
+    outputs: tuple[OutputRecord, ...] = ()  # what its last success wrote
+
+    @property
+    def recorded(self) -> dict:
+        """What `stages.execute` compares against (plain values: Ray ships it)."""
+        return {"input_hash": self.input_hash, "config_hash": self.config_hash,
+                "outputs": [o.to_dict() for o in self.outputs]}
 
 
 @dataclass(frozen=True)
@@ -142,8 +164,10 @@ class Ledger:
                         self.db.execute(stmt)
                 self.db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)",
                                 (str(SCHEMA_VERSION),))
-            version = self.db.execute(
-                "SELECT value FROM meta WHERE key='schema_version'").fetchone()[0]
+                version = self.db.execute(
+                    "SELECT value FROM meta WHERE key='schema_version'").fetchone()[0]
+                if version == "2":
+                    version = self._migrate_from_2()
         except OSError as exc:
             raise EndoMDError(f"cannot create the ledger ({exc.strerror or exc})",
                               exc.filename or self.path) from None
@@ -151,6 +175,17 @@ class Ledger:
             raise EndoMDError(f"cannot open the ledger ({exc})", self.path) from None
         if version != str(SCHEMA_VERSION):
             raise EndoMDError(f"ledger schema {version} is not {SCHEMA_VERSION}", self.path)
+
+    def _migrate_from_2(self) -> str:
+        """Schema 2 → 3 inside the opening transaction: `outputs` (created above with the
+        schema) and `jobs.repair`. Old finished jobs keep no output records until rerun."""
+        cols = {r[1] for r in self.db.execute("PRAGMA table_info(jobs)")}
+        if "repair" not in cols:
+            self.db.execute("ALTER TABLE jobs ADD COLUMN repair TEXT")
+        self.db.execute("UPDATE meta SET value=? WHERE key='schema_version'",
+                        (str(SCHEMA_VERSION),))
+        self._event(None, None, "migrated", None, f"schema 2 -> {SCHEMA_VERSION}")
+        return str(SCHEMA_VERSION)
 
     def close(self) -> None:
         with contextlib.suppress(sqlite3.Error):
@@ -172,6 +207,7 @@ class Ledger:
             except BaseException:
                 self.db.execute("ROLLBACK")
                 raise
+            fault_point("ledger.commit")  # fault-injection tests: written, not yet committed
             self.db.execute("COMMIT")
         except sqlite3.OperationalError as exc:
             raise EndoMDError(f"ledger write failed ({exc})", self.path) from None
@@ -288,8 +324,15 @@ class Ledger:
                  row["stage"]))
             self._event(row["seq_id"], row["stage"], "claimed", worker.name,
                         f"attempt {row['attempts'] + 1}")
+            outputs = self._outputs(db, row["seq_id"], row["stage"])
         return Claim(row["seq_id"], row["stage"], json.loads(row["spec"]), row["attempts"] + 1,
-                     row["input_hash"], row["config_hash"])
+                     row["input_hash"], row["config_hash"], outputs)
+
+    @staticmethod
+    def _outputs(db: sqlite3.Connection, seq_id: str, stage: str) -> tuple[OutputRecord, ...]:
+        return tuple(OutputRecord(r["path"], r["size"], r["sha256"]) for r in db.execute(
+            "SELECT path, size, sha256 FROM outputs WHERE seq_id=? AND stage=? ORDER BY path",
+            (seq_id, stage)))
 
     def heartbeat(self, worker: WorkerId) -> None:
         with self._write() as db:
@@ -306,15 +349,25 @@ class Ledger:
     # -- outcomes -----------------------------------------------------------------------------
     def finish(self, claim: Claim, worker: WorkerId, state: str, outcome: str, seconds: float,
                input_hash: str | None, config_hash: str | None, n_frames: int | None = None,
-               note: str | None = None) -> None:
+               note: str | None = None, outputs: Iterable[OutputRecord] | None = None,
+               repair: str | None = None) -> None:
+        """Record a success; `outputs` (what the job wrote) replace the job's earlier records,
+        `repair` says why a finished job was redone (None: it was not)."""
         with self._write() as db:
-            db.execute(
+            cur = db.execute(
                 "UPDATE jobs SET state=?, outcome=?, finished_at=?, seconds=?, input_hash=?,"
-                " config_hash=?, n_frames=COALESCE(?, n_frames), note=?, error=NULL"
+                " config_hash=?, n_frames=COALESCE(?, n_frames), note=?, error=NULL, repair=?"
                 " WHERE seq_id=? AND stage=? AND worker=?",
                 (state, outcome, time.time(), seconds, input_hash, config_hash, n_frames, note,
-                 claim.seq_id, claim.stage, worker.name))
-            self._event(claim.seq_id, claim.stage, outcome, worker.name, f"{seconds:.3f}s")
+                 repair, claim.seq_id, claim.stage, worker.name))
+            if cur.rowcount and outputs is not None:
+                db.execute("DELETE FROM outputs WHERE seq_id=? AND stage=?",
+                           (claim.seq_id, claim.stage))
+                db.executemany(
+                    "INSERT OR REPLACE INTO outputs VALUES (?,?,?,?,?)",
+                    [(claim.seq_id, claim.stage, o.path, o.size, o.sha256) for o in outputs])
+            self._event(claim.seq_id, claim.stage, outcome, worker.name,
+                        f"{seconds:.3f}s" + (f"; {repair}" if repair else ""))
 
     def fail(self, claim: Claim, worker: WorkerId, error: str, seconds: float) -> str:
         """Record a failure: back to pending while attempts remain, else failed. Returns state."""
@@ -336,6 +389,8 @@ class Ledger:
         db.execute(
             "UPDATE jobs SET state=?, error=?, finished_at=?, input_hash=NULL, config_hash=NULL"
             " WHERE seq_id=? AND stage=?", (state, error, time.time(), seq_id, stage))
+        # what it wrote before may be half-replaced now: its records no longer describe the files
+        db.execute("DELETE FROM outputs WHERE seq_id=? AND stage=?", (seq_id, stage))
         self._event(seq_id, stage, "failed" if state == FAILED else "retry", worker, error)
         if state == FAILED:
             # the later stages of this sequence cannot run: say why instead of leaving them pending
@@ -354,6 +409,9 @@ class Ledger:
             args = (json.dumps(seq_ids),)
         rows = self.db.execute(q + " ORDER BY seq_order, seq_id, stage_order", args).fetchall()
         return [JobRow(**{k: r[k] for k in JobRow.__dataclass_fields__}) for r in rows]
+
+    def outputs(self, seq_id: str, stage: str) -> tuple[OutputRecord, ...]:
+        return self._outputs(self.db, seq_id, stage)
 
     def events(self, event: str | None = None) -> list[sqlite3.Row]:
         if event is None:

@@ -19,7 +19,7 @@ from endomd_batch.batch.workers import POLL_S, Event, WorkerPlan, record_result
 from endomd_batch.errors import EndoMDError
 
 
-def _task(spec: dict, device: str, recorded: tuple, threads: int) -> dict:
+def _task(spec: dict, device: str, recorded: dict, threads: int) -> dict:
     """Runs inside a Ray worker process: one job, its result as a plain dict."""
     from endomd_batch.batch.stages import JobSpec, execute
     from endomd_batch.batch.workers import set_thread_count
@@ -27,7 +27,7 @@ def _task(spec: dict, device: str, recorded: tuple, threads: int) -> dict:
     set_thread_count(threads)  # as the local workers do, so both give the same results
     if device.startswith("cuda"):
         device = "cuda"  # Ray sets CUDA_VISIBLE_DEVICES to the GPU it granted
-    return asdict(execute(JobSpec.from_dict(spec), device, tuple(recorded)))
+    return asdict(execute(JobSpec.from_dict(spec), device, recorded))
 
 
 def _import_ray():
@@ -104,8 +104,7 @@ class RayExecutor:
                         break
                     free.pop(0)
                     ref = remotes[plan.name].remote(
-                        claim.spec, plan.device, (claim.input_hash, claim.config_hash),
-                        plan.threads)
+                        claim.spec, plan.device, claim.recorded, plan.threads)
                     inflight[ref] = (claim, (plan, wid))
                     on_event(Event("start", claim.seq_id, claim.stage, worker=wid.name))
                 # heartbeat first: a run that only waits on jobs another command holds must

@@ -5,8 +5,10 @@ The SLAM itself never touches the file system; this module reads its input and w
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,7 +22,12 @@ from endomd_batch.batch.checkpoints import CheckpointStore, result_config_hash
 from endomd_batch.config import EndoMDConfig, config_to_yaml
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.export.frames_csv import write_frames_csv
-from endomd_batch.export.transient import TransientWriter, remove_transient_outputs
+from endomd_batch.export.transient import (
+    PARTS_DIR,
+    RENDERS_NAME,
+    TransientWriter,
+    remove_transient_outputs,
+)
 from endomd_batch.export.tum import write_tum
 from endomd_batch.matching.cache import CachedMatcher
 from endomd_batch.matching.registry import build_matcher
@@ -61,6 +68,61 @@ def write_slam_outputs(out_dir: Path, store: FrameStore, result: SlamResult,
 
 
 RUN_INFO_NAME = "slam_run.json"
+SEED_CHUNK_ROWS = 16  # rows copied at a time when a finished run's transient rows are re-split
+
+
+def _part_rows(out_dir: Path, upto: int) -> int:
+    """Transient rows the committed parts hold for frames before `upto` (-1: a part unreadable)."""
+    import h5py
+
+    rows = 0
+    for p in (Path(out_dir) / PARTS_DIR).glob("*.h5"):
+        if p.stem.isdigit() and int(p.stem) <= upto:
+            try:
+                with h5py.File(p, "r") as f:
+                    rows += len(f["frame_index"])
+            except Exception:  # noqa: BLE001 — h5py raises OSError, KeyError… on damage
+                return -1
+    return rows
+
+
+def _open_transient(out_dir: Path, store: FrameStore, start: int,
+                    intact: bool) -> TransientWriter | None:
+    """The transient writer of a run resuming after `start` frames, or None when the rows
+    before `start` are gone (the caller then starts over).
+
+    An interrupted run has them in its parts. A finished run merged its parts into
+    `transient_renders.h5` and removed them; when that file is intact (`intact`: its ledger
+    record matched) its first `start` rows are split back into parts, so a finished run whose
+    other outputs were damaged still resumes from its checkpoint."""
+    import h5py
+
+    if _part_rows(out_dir, start) == start:
+        return TransientWriter(out_dir, store.width, store.height, resume_at=start)
+    renders = out_dir / RENDERS_NAME
+    if not intact or not renders.is_file():
+        return None
+    seed = out_dir / f".{RENDERS_NAME}.seed.part.h5"  # swept by the next job if we are killed
+    os.replace(renders, seed)
+    try:
+        with h5py.File(seed, "r") as src:
+            index = src["frame_index"][:start]
+            if len(index) != start or not (index == store.frame_index[:start]).all():
+                return None
+            for part in (out_dir / PARTS_DIR).glob("*"):
+                part.unlink()
+            writer = TransientWriter(out_dir, store.width, store.height, resume_at=start)
+            for i in range(0, start, SEED_CHUNK_ROWS):
+                j = min(start, i + SEED_CHUNK_ROWS)
+                writer.buffer = list(zip(index[i:j].tolist(), src["alpha"][i:j],
+                                         src["rgb"][i:j], strict=True))
+                writer.commit(j)
+            return writer
+    except Exception:  # noqa: BLE001 — an unreadable file: start over
+        return None
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            seed.unlink()
 
 
 def _peak_rss_mb() -> float | None:
@@ -76,13 +138,15 @@ def _peak_rss_mb() -> float | None:
 def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
                    progress: Callable[[int, int | None, object], None] | None = None,
                    resume: bool = True, report: Callable[[str], None] | None = None,
-                   ) -> SlamStageResult:
+                   transient_intact: bool = True) -> SlamStageResult:
     """Run the SLAM over a frame store and write the sequence's outputs.
 
     Every `checkpoint.every_frames` frames the complete state goes to `<out_dir>/checkpoints/`
     (with the transient rows processed so far); with `resume`, a run finds the newest checkpoint
     of the same frame store and configuration and continues from it, giving the same result as an
     uninterrupted run. `report` receives a line for every checkpoint that could not be used.
+    `transient_intact`: whether a finished run's transient outputs may seed a resume (False when
+    the caller found them damaged: the run then starts over).
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -103,14 +167,21 @@ def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
             if system.device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(system.device)
             loaded = ckpts.load_latest(note) if resume else None
+            if loaded is not None and cfg.decomposition.exports_masks:
+                writer = _open_transient(out_dir, store, loaded.n_processed, transient_intact)
+                if writer is None:
+                    note(f"{loaded.path}: not resuming from it: the transient rows before it are "
+                         "gone (merged into transient_renders.h5, which is missing or damaged)")
+                    loaded = None
             start = 0
             if loaded is not None:
                 system.load_state_dict(loaded.state, store.frame)
                 start = loaded.n_processed
             else:
                 ckpts.clear()
-            if cfg.decomposition.enabled:
-                writer = TransientWriter(out_dir, store.width, store.height, resume_at=start)
+            if cfg.decomposition.exports_masks:
+                if writer is None:
+                    writer = TransientWriter(out_dir, store.width, store.height, resume_at=0)
                 system.on_transient = writer
             else:
                 remove_transient_outputs(out_dir)

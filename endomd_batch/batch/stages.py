@@ -3,8 +3,10 @@
 A job is a JSON-able `JobSpec` (what the ledger stores and Ray ships); `execute` runs it in
 whatever process holds it and returns a `JobResult` — it never touches the ledger, and writes only
 inside the sequence's own output folder. Each stage first hashes its inputs and its part of the
-config; when both equal those of its last success (recorded in the ledger) and its outputs exist,
-it is skipped as `unchanged`.
+config; when both equal those of its last success (recorded in the ledger) and every file it
+recorded then is still there with the same size and sha256 (`batch.outputs`), it is skipped as
+`unchanged`; an output missing or different makes it run again (`repair` says which), the SLAM
+resuming from its newest checkpoint. What a job wrote comes back in its result for the ledger.
 
 The "match" stage precomputes what the SLAM will ask the matcher for whatever its state: the
 global descriptor of every frame (every keyframe and relocalization query uses one), into the
@@ -23,6 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from endomd_batch.batch.outputs import Damage, OutputRecord, describe, record, verify
 from endomd_batch.errors import EndoMDError, one_line
 
 STAGES = ("ingest", "match", "slam", "export", "evaluate")
@@ -62,6 +65,28 @@ class JobResult:
     config_hash: str | None = None
     n_frames: int | None = None
     note: str | None = None
+    outputs: list[dict] | None = None  # OutputRecord dicts: what the job's files are now
+    repair: str | None = None  # a finished job redone: which recorded output was damaged
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """What the ledger holds of a job's last success: its hashes and the files it wrote."""
+
+    input_hash: str | None = None
+    config_hash: str | None = None
+    outputs: tuple[OutputRecord, ...] = ()
+
+    @classmethod
+    def of(cls, value: Recorded | dict | tuple | None) -> Recorded:
+        """From `Claim.recorded` (a plain dict: Ray ships it), an (input, config) hash pair or
+        None (nothing recorded)."""
+        if value is None or isinstance(value, Recorded):
+            return value or cls()
+        if isinstance(value, dict):
+            return cls(value.get("input_hash"), value.get("config_hash"),
+                       tuple(OutputRecord.from_dict(o) for o in value.get("outputs") or ()))
+        return cls(*value)
 
 
 @dataclass(frozen=True)
@@ -71,6 +96,7 @@ class _Done:
     config_hash: str | None
     n_frames: int | None = None
     note: str | None = None
+    repair: str | None = None
 
 
 def hash_json(obj: Any) -> str:
@@ -123,9 +149,26 @@ def slam_config_hash(config: dict[str, Any]) -> str:
     return hash_json({k: v for k, v in config.items() if k not in SLAM_NEUTRAL_SECTIONS})
 
 
-def _unchanged(recorded: tuple[str | None, str | None], ih: str, ch: str, outputs: list[Path],
-               force: bool) -> bool:
-    return (not force and recorded == (ih, ch) and all(p.is_file() for p in outputs))
+def _check(recorded: Recorded, ih: str, ch: str, out: Path, required: list[Path],
+           force: bool) -> tuple[bool, list[Damage]]:
+    """(unchanged, damage): unchanged when the hashes equal the last success's, the required
+    outputs exist and every recorded one is as recorded; `damage` lists what is not (empty when
+    the job runs for another reason: forced, new inputs or config, never done)."""
+    if force or (recorded.input_hash, recorded.config_hash) != (ih, ch):
+        return False, []
+    damage = verify(out, recorded.outputs)
+    known = {r.path for r in recorded.outputs}
+    damage += [Damage(p.relative_to(out).as_posix(), "missing") for p in required
+               if not p.is_file() and p.relative_to(out).as_posix() not in known]
+    return not damage, damage
+
+
+def _repair(damage: list[Damage]) -> str | None:
+    return f"redone: {describe(damage)}" if damage else None
+
+
+def _with_repair(repair: str | None, note: str | None) -> str | None:
+    return "; ".join(x for x in (repair, note) if x) or None
 
 
 def _store_hash(store_path: Path) -> str:
@@ -169,12 +212,17 @@ def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None)
     cfg = _config(spec)
     frames = None if spec.frames is None else FrameRange(**spec.frames)
     out = Path(spec.out_dir)
+    # ingest decides "current" from the sources; a store that is not what this job recorded
+    # (truncated, replaced) is rebuilt whatever they say
+    damage = [] if spec.force else verify(out, recorded.outputs)
     res = ingest_sequence(Path(spec.seq_dir), out / FRAME_STORE_NAME, cfg.ingest, frames=frames,
-                          sequence_id=spec.seq_id, force=spec.force, progress=progress)
+                          sequence_id=spec.seq_id, force=spec.force or bool(damage),
+                          progress=progress)
     with FrameStore(res.store_path) as store:
         fingerprint = store.attrs.get("input_fingerprint")
     ch = hash_json({"ingest": spec.config["ingest"], "frames": spec.frames})
-    return _Done("unchanged" if res.skipped else "ran", fingerprint, ch, res.n_frames)
+    return _Done("unchanged" if res.skipped else "ran", fingerprint, ch, res.n_frames,
+                 _repair(damage), _repair(damage))
 
 
 def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
@@ -189,7 +237,8 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
     matcher = build_matcher(cfg.matching)
     ch = matcher_key(matcher)
     cache = cache_path_for(store_path, ch)
-    if _unchanged(recorded, ih, ch, [cache], spec.force) and not drop_damaged_cache(cache):
+    if _check(recorded, ih, ch, Path(spec.out_dir), [cache], spec.force)[0] \
+            and not drop_damaged_cache(cache):
         return _Done("unchanged", ih, ch)
     drop_damaged_cache(cache)
     with FrameStore(store_path) as store:
@@ -212,19 +261,24 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
     store_path = out / FRAME_STORE_NAME
     ih = _store_hash(store_path)
     ch = slam_config_hash(spec.config)
-    if _unchanged(recorded, ih, ch, [out / n for n in SLAM_OUTPUTS], spec.force):
+    unchanged, damage = _check(recorded, ih, ch, out, [out / n for n in SLAM_OUTPUTS],
+                               spec.force)
+    if unchanged:
         return _Done("unchanged", ih, ch)
     cfg = _config(spec, device)
     drop_damaged_cache(_cache_path(cfg, store_path))
-    # a rerun after an interruption continues from the newest checkpoint; --force/--restart
-    # starts afresh
+    # a rerun after an interruption, or of a finished run whose outputs were damaged, continues
+    # from the newest checkpoint; --force/--restart starts afresh
     res = run_slam_stage(store_path, out, cfg, resume=not spec.force,
-                         progress=None if progress is None else (lambda d, n, _log: progress(d, n)))
+                         progress=None if progress is None else (lambda d, n, _log: progress(d, n)),
+                         transient_intact=not any(d.path.startswith("transient")
+                                                  for d in damage))
     resumed = "" if res.resumed_from is None else f"resumed after frame {res.resumed_from}; "
     skipped = "".join(f"; {n}" for n in res.notes)  # checkpoints that could not be used
-    return _Done("ran", ih, ch, res.n_frames,
-                 f"{resumed}{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
-                 f"{res.matcher_pairs_computed} pairs matched in the SLAM{skipped}")
+    repair = _repair(damage)
+    return _Done("ran", ih, ch, res.n_frames, _with_repair(
+        repair, f"{resumed}{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
+        f"{res.matcher_pairs_computed} pairs matched in the SLAM{skipped}"), repair)
 
 
 def _export_inputs(out: Path) -> list[Path]:
@@ -241,10 +295,13 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
     cfg = _config(spec)
     if not cfg.export.mesh:
         return _Done("ran", ih, ch, note="mesh export disabled (export.mesh: false)")
-    if _unchanged(recorded, ih, ch, [out / "mesh.ply"], spec.force):
+    unchanged, damage = _check(recorded, ih, ch, out, [out / "mesh.ply"], spec.force)
+    if unchanged:
         return _Done("unchanged", ih, ch)
     res = export_mesh(out, store_path, cfg, device)
-    return _Done("ran", ih, ch, note=f"mesh: {res.n_views} views, {res.n_triangles} triangles")
+    repair = _repair(damage)
+    return _Done("ran", ih, ch, note=_with_repair(
+        repair, f"mesh: {res.n_views} views, {res.n_triangles} triangles"), repair=repair)
 
 
 def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
@@ -256,10 +313,12 @@ def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | Non
     ih = hash_json([hash_files(inputs), hash_tree_stat(out / "transient"),
                     hash_tree_stat(gt)])
     ch = hash_json({k: v for k, v in spec.config.items() if k != "device"})
-    if _unchanged(recorded, ih, ch, [out / "metrics.json"], spec.force):
+    unchanged, damage = _check(recorded, ih, ch, out, [out / "metrics.json"], spec.force)
+    if unchanged:
         return _Done("unchanged", ih, ch)
     evaluate_sequence(out, _config(spec), gt)
-    return _Done("ran", ih, ch)
+    repair = _repair(damage)
+    return _Done("ran", ih, ch, note=repair, repair=repair)
 
 
 _RUNNERS = {"ingest": _run_ingest, "match": _run_match, "slam": _run_slam,
@@ -297,15 +356,23 @@ def sweep_partial_files(out_dir: Path) -> list[Path]:
     return removed
 
 
-def execute(spec: JobSpec, device: str, recorded: tuple[str | None, str | None] = (None, None),
+def execute(spec: JobSpec, device: str, recorded: Recorded | dict | tuple | None = None,
             progress: Progress | None = None) -> JobResult:
-    """Run one job; every failure comes back as a `failed` result with a one-line reason."""
+    """Run one job; every failure comes back as a `failed` result with a one-line reason.
+    `recorded`: the ledger's record of its last success (see `Recorded.of`)."""
     t0 = time.perf_counter()
+    rec = Recorded.of(recorded)
     try:
-        sweep_partial_files(Path(spec.out_dir))
-        done = _RUNNERS[spec.stage](spec, device, recorded, progress)
+        out = Path(spec.out_dir)
+        sweep_partial_files(out)
+        done = _RUNNERS[spec.stage](spec, device, rec, progress)
+        # unchanged: the recorded files were just verified, no need to hash them twice; a ledger
+        # from before output records gets them now
+        outputs = rec.outputs if done.outcome == "unchanged" and rec.outputs else \
+            record(spec.stage, out)
     except Exception as exc:  # the job fails alone; the worker lives on for the next one
         return JobResult(spec.seq_id, spec.stage, "failed", "error", time.perf_counter() - t0,
                          note=describe_error(exc, spec.out_dir))
     return JobResult(spec.seq_id, spec.stage, "done", done.outcome, time.perf_counter() - t0,
-                     done.input_hash, done.config_hash, done.n_frames, done.note)
+                     done.input_hash, done.config_hash, done.n_frames, done.note,
+                     [o.to_dict() for o in outputs], done.repair)

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from endomd_batch.batch.outputs import OutputRecord
 from endomd_batch.batch.stages import STAGES
 from endomd_batch.errors import ConfigError, EndoMDError
 
@@ -117,8 +118,10 @@ def record_result(ledger, claim, wid, res, ledger_s: float = 0.0) -> Event:
         state = ledger.fail(claim, wid, res.note or "failed", res.seconds)
     else:
         state = res.state
+        outputs = None if res.outputs is None else [OutputRecord.from_dict(o)
+                                                    for o in res.outputs]
         ledger.finish(claim, wid, res.state, res.outcome, res.seconds, res.input_hash,
-                      res.config_hash, res.n_frames, res.note)
+                      res.config_hash, res.n_frames, res.note, outputs, res.repair)
     return Event("end", claim.seq_id, claim.stage, state=state, outcome=res.outcome,
                  seconds=res.seconds, note=res.note, worker=wid.name, done=res.n_frames or 0,
                  ledger_s=ledger_s + time.perf_counter() - t0)
@@ -172,7 +175,7 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                 events.put(Event("progress", _c.seq_id, _c.stage, done, total, worker=wid.name))
 
             spec = JobSpec.from_dict(claim.spec)
-            res = execute(spec, plan.device, (claim.input_hash, claim.config_hash), progress)
+            res = execute(spec, plan.device, claim.recorded, progress)
             events.put(record_result(ledger, claim, wid, res, t_claim))
     except EndoMDError as exc:  # the ledger itself failed (disk full, unwritable): stop all
         events.put(Event("fatal", note=str(exc), worker=wid.name))

@@ -136,11 +136,13 @@ def process(
         outcomes = run_cohort(m, list(set_), force=force, only=list(only) or None,
                               log=lambda msg: console.print(msg), options=opts, on_event=display)
     table = Table(title=f"cohort {m.cohort} → {m.output_root}")
-    for col in ("sequence", "status", "stages", "seconds"):
+    for col in ("sequence", "status", "stages", "seconds", "note"):
         table.add_column(col)
     for o in outcomes:
         stages = ", ".join(f"{k}: {v}" for k, v in o.stages.items())
-        table.add_row(o.id, "ok" if o.ok else "FAILED", stages, f"{o.seconds:.1f}")
+        # a finished stage redone because an output was missing or not what the ledger recorded
+        table.add_row(o.id, "ok" if o.ok else "FAILED", stages, f"{o.seconds:.1f}",
+                      "; ".join(o.repairs))
     console.print(table)
     _print_summary(Path(m.output_root), console)
     failed = [o for o in outcomes if not o.ok]

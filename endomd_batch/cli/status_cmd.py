@@ -1,7 +1,10 @@
-"""`endomd-batch status OUTPUT_ROOT`: the job ledger as a table."""
+"""`endomd-batch status OUTPUT_ROOT [--verify]`: the job ledger as a table, or a check of the
+finished jobs' files against what the ledger recorded."""
 
 from __future__ import annotations
 
+import json
+import sys
 import time
 from pathlib import Path
 
@@ -9,7 +12,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from endomd_batch.batch.ledger import open_existing
+from endomd_batch.batch.ledger import FINISHED, Ledger, open_existing
+from endomd_batch.batch.outputs import verify_cohort
 from endomd_batch.cli.app import app
 
 _STYLE = {"done": "green", "skipped": "cyan", "running": "yellow", "pending": "white",
@@ -23,8 +27,14 @@ def _when(t: float | None) -> str:
 @app.command()
 def status(
     output_root: Path = typer.Argument(..., help="A cohort's output root (holds ledger.sqlite)."),
+    verify: bool = typer.Option(
+        False, "--verify", help="Check every finished job's files (size, sha256) against the "
+        "ledger instead; runs nothing. Exit 1 when a file is missing or differs."),
 ) -> None:
     """Every job of the cohort: state, attempts, worker, device, times, errors."""
+    if verify:
+        _verify(output_root)
+        return
     with open_existing(output_root) as ledger:
         ledger.requeue_dead()  # a job whose worker is gone is not shown as running
         rows = ledger.jobs()
@@ -49,3 +59,27 @@ def status(
         if why and r.state != "done":
             console.print(f"{r.seq_id}/{r.stage} ({r.state}): {why}", markup=False,
                           soft_wrap=True)
+        elif r.repair and r.state == "done":  # its last run redid it: an output was damaged
+            console.print(f"{r.seq_id}/{r.stage} ({r.state}): {r.repair}", markup=False,
+                          soft_wrap=True)
+
+
+def _verify(output_root: Path) -> None:
+    """One line per damaged (or unverifiable) file on stderr, a count on stdout."""
+    with open_existing(output_root) as ledger:
+        jobs = _finished(ledger)
+        n_open = sum(r.state not in FINISHED for r in ledger.jobs())
+    t0 = time.perf_counter()
+    checked, problems = verify_cohort(jobs)
+    for p in problems:
+        print(f"error: {p.line()}", file=sys.stderr)
+    unfinished = f"; {n_open} jobs not finished, not checked" if n_open else ""
+    print(f"verified {checked} files of {len(jobs)} finished jobs in "
+          f"{time.perf_counter() - t0:.1f} s: {len(problems)} problems{unfinished}")
+    if problems:
+        raise typer.Exit(1)
+
+
+def _finished(ledger: Ledger) -> list[tuple[str, str, Path, tuple]]:
+    return [(r.seq_id, r.stage, Path(json.loads(r.spec)["out_dir"]),
+             ledger.outputs(r.seq_id, r.stage)) for r in ledger.jobs() if r.state in FINISHED]

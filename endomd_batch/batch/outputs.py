@@ -1,0 +1,151 @@
+"""What each stage writes into a sequence folder, its records (size + sha256) and their check.
+
+Every file belongs to exactly one stage, so a damaged file names the stage that redoes it:
+
+- ingest: `frames.h5`;
+- match: nothing recorded: its matcher cache (`frames.matches.<key>.h5`) is also written by the
+  SLAM (the pairs it matches), holds only derivable data and is read back in full, and dropped
+  when damaged, before each use (`stages.drop_damaged_cache`);
+- slam: `trajectory.txt`, `trajectory_gt.txt`, `frames.csv`, `static_gaussians.ply`,
+  `config.yaml`, `slam_run.json`, `transient_renders.h5` and `transient/*.exr` — not
+  `checkpoints/` (resume state, replaced as the SLAM runs);
+- export: `mesh.ply`;
+- evaluate: `metrics.json`.
+
+Files the `report` command adds (plots, HTML) belong to no stage and are not recorded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+CHUNK = 1 << 20
+
+_OWNED: dict[str, tuple[str, ...]] = {
+    "ingest": ("frames.h5",),
+    "match": (),
+    "slam": ("trajectory.txt", "trajectory_gt.txt", "frames.csv", "static_gaussians.ply",
+             "config.yaml", "slam_run.json", "transient_renders.h5", "transient/*.exr"),
+    "export": ("mesh.ply",),
+    "evaluate": ("metrics.json",),
+}
+
+
+@dataclass(frozen=True)
+class OutputRecord:
+    """One file a job wrote, as the ledger keeps it (path relative to the sequence folder)."""
+
+    path: str
+    size: int
+    sha256: str
+
+    def to_dict(self) -> dict:
+        return {"path": self.path, "size": self.size, "sha256": self.sha256}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> OutputRecord:
+        return cls(str(d["path"]), int(d["size"]), str(d["sha256"]))
+
+
+@dataclass(frozen=True)
+class Damage:
+    """A recorded output that is not what was recorded."""
+
+    path: str  # relative to the sequence folder
+    problem: str  # "missing" | "size 120 B, recorded 4.1 kB" | "content differs (same size)"
+
+    def __str__(self) -> str:
+        return f"{self.path} {self.problem}"
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file, read in 1 MiB chunks (frame stores run to gigabytes)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(CHUNK), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def owned_files(stage: str, out_dir: Path) -> list[Path]:
+    """The files of this stage that exist in a sequence folder now, sorted."""
+    out_dir = Path(out_dir)
+    found: set[Path] = set()
+    for pattern in _OWNED[stage]:
+        found.update(p for p in out_dir.glob(pattern) if p.is_file())
+    return sorted(found)
+
+
+def record(stage: str, out_dir: Path) -> tuple[OutputRecord, ...]:
+    """Size and sha256 of every file the stage owns (call it after the stage wrote them)."""
+    out_dir = Path(out_dir)
+    return tuple(OutputRecord(p.relative_to(out_dir).as_posix(), p.stat().st_size,
+                              file_sha256(p)) for p in owned_files(stage, out_dir))
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return str(n)
+
+
+def verify(out_dir: Path, records: Iterable[OutputRecord]) -> list[Damage]:
+    """Every recorded file that is missing or differs (size first; the hash only when the size
+    matches, so a truncated gigabyte store costs a stat)."""
+    out_dir = Path(out_dir)
+    damage = []
+    for r in records:
+        p = out_dir / r.path
+        try:
+            size = p.stat().st_size
+        except FileNotFoundError:
+            damage.append(Damage(r.path, "missing"))
+            continue
+        if size != r.size:
+            damage.append(Damage(r.path, f"size {_size(size)}, recorded {_size(r.size)}"))
+        elif file_sha256(p) != r.sha256:
+            damage.append(Damage(r.path, "content differs from the ledger's (same size)"))
+    return damage
+
+
+def describe(damage: list[Damage], limit: int = 3) -> str:
+    """'static_gaussians.ply size 1.2 kB, recorded 54.0 kB; +2 more' for a ledger note."""
+    text = "; ".join(str(d) for d in damage[:limit])
+    return text + (f"; +{len(damage) - limit} more" if len(damage) > limit else "")
+
+
+@dataclass(frozen=True)
+class FileProblem:
+    """One problem `status --verify` reports: a damaged file, or a job with nothing recorded."""
+
+    seq_id: str
+    stage: str
+    path: Path  # the file (absolute), or the sequence folder for an unrecorded job
+    problem: str
+
+    def line(self) -> str:
+        return f"{self.path}: {self.problem} ({self.seq_id}/{self.stage} output)"
+
+
+def verify_cohort(jobs: Iterable[tuple[str, str, Path, tuple[OutputRecord, ...]]],
+                  ) -> tuple[int, list[FileProblem]]:
+    """Check finished jobs' files: (files checked, problems). `jobs`: (sequence, stage, its
+    output folder, the ledger's records). A stage that writes files but has no records (finished
+    under a ledger from before output records) is a problem too: it cannot be verified."""
+    checked, problems = 0, []
+    for seq_id, stage, out_dir, records in jobs:
+        if not records:
+            if _OWNED[stage]:
+                problems.append(FileProblem(seq_id, stage, Path(out_dir),
+                                            "no output records in the ledger (finished before "
+                                            "they were kept; rerun process to record them)"))
+            continue
+        checked += len(records)
+        problems += [FileProblem(seq_id, stage, Path(out_dir) / d.path, d.problem)
+                     for d in verify(out_dir, records)]
+    return checked, problems
