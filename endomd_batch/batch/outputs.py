@@ -55,7 +55,7 @@ class Damage:
     """A recorded output that is not what was recorded."""
 
     path: str  # relative to the sequence folder
-    problem: str  # "missing" | "size 120 B, recorded 4.1 kB" | "content differs (same size)"
+    problem: str  # "missing" | "size 120 B, recorded 4100 B" | "content differs … (same size)"
 
     def __str__(self) -> str:
         return f"{self.path} {self.problem}"
@@ -86,14 +86,6 @@ def record(stage: str, out_dir: Path) -> tuple[OutputRecord, ...]:
                               file_sha256(p)) for p in owned_files(stage, out_dir))
 
 
-def _size(n: int) -> str:
-    for unit in ("B", "kB", "MB", "GB"):
-        if n < 1000 or unit == "GB":
-            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1000
-    return str(n)
-
-
 def verify(out_dir: Path, records: Iterable[OutputRecord]) -> list[Damage]:
     """Every recorded file that is missing or differs (size first; the hash only when the size
     matches, so a truncated gigabyte store costs a stat)."""
@@ -107,14 +99,14 @@ def verify(out_dir: Path, records: Iterable[OutputRecord]) -> list[Damage]:
             damage.append(Damage(r.path, "missing"))
             continue
         if size != r.size:
-            damage.append(Damage(r.path, f"size {_size(size)}, recorded {_size(r.size)}"))
+            damage.append(Damage(r.path, f"size {size} B, recorded {r.size} B"))
         elif file_sha256(p) != r.sha256:
             damage.append(Damage(r.path, "content differs from the ledger's (same size)"))
     return damage
 
 
 def describe(damage: list[Damage], limit: int = 3) -> str:
-    """'static_gaussians.ply size 1.2 kB, recorded 54.0 kB; +2 more' for a ledger note."""
+    """'static_gaussians.ply size 1000 B, recorded 54012 B; +2 more' for a ledger note."""
     text = "; ".join(str(d) for d in damage[:limit])
     return text + (f"; +{len(damage) - limit} more" if len(damage) > limit else "")
 

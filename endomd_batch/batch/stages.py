@@ -152,11 +152,14 @@ def slam_config_hash(config: dict[str, Any]) -> str:
 def _check(recorded: Recorded, ih: str, ch: str, out: Path, required: list[Path],
            force: bool) -> tuple[bool, list[Damage]]:
     """(unchanged, damage): unchanged when the hashes equal the last success's, the required
-    outputs exist and every recorded one is as recorded; `damage` lists what is not (empty when
-    the job runs for another reason: forced, new inputs or config, never done)."""
-    if force or (recorded.input_hash, recorded.config_hash) != (ih, ch):
+    outputs exist and every recorded one is as recorded; `damage` lists the recorded files that
+    are missing or differ, also when the job reruns anyway (new inputs or config), so the note
+    says so; nothing is checked for a forced job."""
+    if force:
         return False, []
     damage = verify(out, recorded.outputs)
+    if (recorded.input_hash, recorded.config_hash) != (ih, ch):
+        return False, damage
     known = {r.path for r in recorded.outputs}
     damage += [Damage(p.relative_to(out).as_posix(), "missing") for p in required
                if not p.is_file() and p.relative_to(out).as_posix() not in known]
