@@ -149,6 +149,12 @@ def lens_timeline(out_dir: Path, rows: list[dict[str, str]], cfg: EndoMDConfig,
         tau=cfg.gate.min_match_fraction, threshold=thr)
 
 
+def _list(a: np.ndarray) -> list[float | None]:
+    """Plain numbers in the page (null where there is none), not plotly's base64 arrays: the
+    timeline is small, and its values stay readable in the HTML."""
+    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, np.float64)]
+
+
 def timeline_figure(tl: LensTimeline, title: str):
     """A plotly figure: coverage (row 1), ρ_t with τ_ρ (row 2), the gate (row 3), flush intervals
     and gate-closed frames shaded across all rows."""
@@ -157,27 +163,28 @@ def timeline_figure(tl: LensTimeline, title: str):
 
     fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.05,
                         row_heights=[0.5, 0.32, 0.18])
-    x = tl.frames
+    x = tl.frames.tolist()
     pct = f"≥ {tl.threshold:g}"
-    fig.add_trace(go.Scatter(x=x, y=tl.coverage, name="transient mask coverage",
+    fig.add_trace(go.Scatter(x=x, y=_list(tl.coverage), name="transient mask coverage",
                              mode="lines+markers", marker_size=4, line_color="#1b9e3a",
                              hovertemplate=f"frame %{{x}}: %{{y:.1%}} of the image α^t {pct}"
                                            "<extra></extra>"), row=1, col=1)
     if tl.lens is not None:
-        fig.add_trace(go.Scatter(x=x, y=tl.lens, name="lens evidence coverage",
+        fig.add_trace(go.Scatter(x=x, y=_list(tl.lens), name="lens evidence coverage",
                                  mode="lines", line_color="#1e50ff",
                                  hovertemplate=f"frame %{{x}}: %{{y:.1%}} lens {pct}"
                                                "<extra></extra>"), row=1, col=1)
     if tl.lens_fraction is not None:
-        fig.add_trace(go.Scatter(x=x, y=tl.lens_fraction, name="lens_fraction (frames.csv)",
+        fig.add_trace(go.Scatter(x=x, y=_list(tl.lens_fraction), name="lens_fraction (frames.csv)",
                                  mode="lines", line=dict(color="#1e50ff", dash="dot")),
                       row=1, col=1)
-    fig.add_trace(go.Scatter(x=x, y=tl.rho, name="ρ_t", mode="lines+markers", marker_size=3,
+    fig.add_trace(go.Scatter(x=x, y=_list(tl.rho), name="ρ_t", mode="lines+markers", marker_size=3,
                              line_color="#1f77b4"), row=2, col=1)
-    fig.add_trace(go.Scatter(x=[x.min() - 0.5, x.max() + 0.5], y=[tl.tau, tl.tau],
+    span = [min(x) - 0.5, max(x) + 0.5] if x else [0, 1]
+    fig.add_trace(go.Scatter(x=span, y=[tl.tau, tl.tau],
                              name=f"τ_ρ = {tl.tau:g}", mode="lines",
                              line=dict(color="#d62728", dash="dash")), row=2, col=1)
-    fig.add_trace(go.Scatter(x=x, y=tl.gate_open.astype(int), name="gate (1 open, 0 closed)",
+    fig.add_trace(go.Scatter(x=x, y=tl.gate_open.astype(int).tolist(), name="gate (1 open, 0 closed)",
                              mode="lines", line_shape="hvh", line_color="#444"), row=3, col=1)
     for k, (a, b) in enumerate(tl.flush_intervals()):
         fig.add_vrect(x0=a, x1=b, fillcolor="#4fc3f7", opacity=0.25, line_width=0,
