@@ -14,7 +14,7 @@ from pathlib import Path
 
 from endomd_batch.atomic import write_text_atomic
 from endomd_batch.config import EndoMDConfig
-from endomd_batch.errors import InputError
+from endomd_batch.errors import EndoMDError, InputError
 from endomd_batch.evaluate.plots import PLOTS_DIR, sequence_plots
 from endomd_batch.evaluate.sequence import METRICS_NAME, run_config
 from endomd_batch.evaluate.summary import (
@@ -190,7 +190,7 @@ def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
     fig = view_figure(data, rows, K, size)
     notes = []
     if data.mesh is None:
-        notes.append("no mesh.ply (export did not run or failed)")
+        notes.append("no readable mesh.ply (export did not run, failed or left a damaged file)")
     elif data.mesh_triangles_in > len(data.mesh[1]):
         notes.append(f"mesh decimated from {data.mesh_triangles_in} to {len(data.mesh[1])} "
                      "triangles (open3d quadric decimation, vertex colours kept)")
@@ -296,9 +296,9 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
                          output_root)
     report = output_root / REPORT_DIR
     report.mkdir(parents=True, exist_ok=True)
-    write_plotly_js(report)
     rows = []
     if dirs:
+        write_plotly_js(report)  # the sequence pages' one script; the index needs none
         write_summary(output_root)
         rows = summary_rows(output_root)
         shutil.copyfile(output_root / "summary.csv", report / "summary.csv")
@@ -308,12 +308,14 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
             sequence_plots(d, metrics=json.loads((d / METRICS_NAME).read_text()))
         page_dir = report / d.name
         page_dir.mkdir(parents=True, exist_ok=True)
+        for v in VIEWS:
+            (page_dir / f"thumb_{v}.png").unlink(missing_ok=True)
         if (d / "mesh.ply").is_file():
-            write_thumbnails(d / "mesh.ply", page_dir)
-            thumbs.add(d.name)
-        else:
-            for v in VIEWS:
-                (page_dir / f"thumb_{v}.png").unlink(missing_ok=True)
+            try:
+                write_thumbnails(d / "mesh.ply", page_dir)
+                thumbs.add(d.name)
+            except EndoMDError as exc:  # a damaged mesh: say so in its row, report the rest
+                states.setdefault(d.name, SequenceState(d.name, True, f"thumbnails: {exc}"))
         sequence_page(d, page_dir, states.get(d.name))
     n_failed = sum(st.failed for st in states.values())
     body = (f"<h1>Cohort {html.escape(output_root.name)}: {len(rows)} sequences evaluated"

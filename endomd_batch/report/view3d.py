@@ -96,6 +96,8 @@ def scene_data(out_dir: Path, metrics: dict, max_triangles: int = MAX_TRIANGLES,
     ts_e, P = read_tum(out_dir / "trajectory.txt")
     mesh, n_tri = (decimated_mesh(out_dir / "mesh.ply", max_triangles)
                    if (out_dir / "mesh.ply").is_file() else (None, 0))
+    if mesh is not None and len(mesh[1]) == 0:
+        mesh = None  # open3d reads a damaged PLY as an empty mesh (with a warning)
     pts, n_pts = (gaussian_points(out_dir / "static_gaussians.ply", max_points)
                   if (out_dir / "static_gaussians.ply").is_file() else (None, 0))
     frames = [int(round(t)) for t in ts_e]
