@@ -31,7 +31,7 @@ def ingest(
     if height is not None:
         overrides.append(f"ingest.height_px={height}")
     cfg = load_config(config, overrides)
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)  # one line, however long the path
     rng = FrameRange.parse(frames) if frames else None
     with console.status("ingesting…") as status:
         res = ingest_sequence(

@@ -206,7 +206,8 @@ def corner_mask(rgb_samples: list[np.ndarray], threshold: int) -> np.ndarray:
     """
     peak = np.zeros(rgb_samples[0].shape[:2], np.uint8)
     for img in rgb_samples:
-        np.maximum(peak, img.max(axis=2), out=peak)
+        for channel in cv2.split(img):  # img.max(axis=2) is ~30× slower
+            cv2.max(peak, channel, dst=peak)
     mask = (peak > threshold).astype(np.uint8)
     # keep the connected region containing the centre, filled
     n, labels = cv2.connectedComponents(mask)
