@@ -3,6 +3,7 @@
 and the lens timeline's coverage is the EXR masks' share at or above the threshold."""
 
 import csv
+import dataclasses
 
 import cv2
 import numpy as np
@@ -198,7 +199,14 @@ def test_lens_timeline_coverage_is_the_masks_share_at_or_above_the_threshold(mas
     assert [float(r["mask_coverage"]) for r in back if r["mask_coverage"]] == pytest.approx(
         [c for c in tl.coverage if np.isfinite(c)], abs=1e-6)
     # the strip picks the most covered frames, spaced, in time order
-    assert top_coverage_frames(tl, 2) == [0, 2]
+    assert top_coverage_frames(tl, 2) == [0, 5]  # 4 processed frames apart; frame 3 has none
+    assert top_coverage_frames(tl, 3) == [0, 2, 5]  # indices 0, 2, 4: 8 // 3 = 2 apart
+    # one event: 10 // 2 = 5 apart fits only one frame, so the spacing is halved to fit two
+    burst = dataclasses.replace(tl, frames=np.arange(10), coverage=np.array(
+        [0, 0, 0, 0, 0.9, 0.8, 0.7, 0, 0, 0.0]))
+    assert top_coverage_frames(burst, 2) == [4, 6]
+    assert top_coverage_frames(burst, 5) == [4, 5, 6]  # frames without coverage never shown
+    assert top_coverage_frames(tl, 8) == [0, 1, 2, 5, 7, 8, 9]
     assert top_coverage_frames(tl, 1) == [0]
 
 

@@ -236,8 +236,8 @@ def _lens_section(seq_dir: Path, page_dir: Path, rows: list[dict], cfg: EndoMDCo
     shown = write_lens_strip(seq_dir, store, tl, cfg.evaluation.strip_frames,
                              page_dir / "lens_strip.png") if store is not None else []
     if shown:
-        cap = ("Observed frames at the moments of most mask coverage (at least a few frames "
-               "apart), the transient mask tinted green (opacity 0.6·α^t, outlined where "
+        cap = ("Observed frames at the moments of most mask coverage (spread out: one long "
+               "event does not fill the strip), the transient mask tinted green (opacity 0.6·α^t, outlined where "
                f"α^t ≥ {tl.threshold:g})" + ("; blue outline: lens evidence"
                                              if tl.lens is not None else "") + ".")
         out.append(f'<figure><img src="lens_strip.png" alt="{html.escape(cap)}">'

@@ -186,14 +186,14 @@ def timeline_figure(tl: LensTimeline, title: str):
                              line=dict(color="#d62728", dash="dash")), row=2, col=1)
     fig.add_trace(go.Scatter(x=x, y=tl.gate_open.astype(int).tolist(), name="gate (1 open, 0 closed)",
                              mode="lines", line_shape="hvh", line_color="#444"), row=3, col=1)
-    for k, (a, b) in enumerate(tl.flush_intervals()):
-        fig.add_vrect(x0=a, x1=b, fillcolor="#4fc3f7", opacity=0.25, line_width=0,
-                      layer="below", row="all", col=1, name="flush (ground truth)",
-                      showlegend=k == 0, legendgroup="flush")
-    for k, (a, b) in enumerate(tl.closed_intervals()):
-        fig.add_vrect(x0=a, x1=b, fillcolor="#d62728", opacity=0.12, line_width=0,
-                      layer="below", row="all", col=1, name="gate closed",
-                      showlegend=k == 0, legendgroup="closed")
+    # one rectangle per interval across all three rows (paper y), one legend entry per kind
+    for intervals, name, color, op in ((tl.flush_intervals(), "flush (ground truth)", "#4fc3f7",
+                                        0.25),
+                                       (tl.closed_intervals(), "gate closed", "#d62728", 0.12)):
+        for k, (a, b) in enumerate(intervals):
+            fig.add_shape(type="rect", xref="x", yref="paper", x0=a, x1=b, y0=0, y1=1,
+                          fillcolor=color, opacity=op, line_width=0, layer="below", name=name,
+                          showlegend=k == 0, legendgroup=name)
     fig.update_yaxes(title_text="image covered", tickformat=".0%", rangemode="tozero",
                      row=1, col=1)
     fig.update_yaxes(title_text="ρ_t", range=[-0.02, 1.05], row=2, col=1)
@@ -207,17 +207,22 @@ def timeline_figure(tl: LensTimeline, title: str):
 
 
 def top_coverage_frames(tl: LensTimeline, k: int) -> list[int]:
-    """Up to k frames of most coverage (> 0), at least len/(2k) frames apart so that one long
-    event does not fill the strip; returned in time order."""
+    """Up to k frames of most coverage (> 0), spread out: at least len/k processed frames apart
+    so that one long event (a flush) does not fill the strip, the spacing halved while fewer
+    than k fit; returned in time order."""
     cov = np.where(np.isfinite(tl.coverage), tl.coverage, -1.0)
-    gap = max(1, len(cov) // (2 * max(k, 1)))
-    picked: list[int] = []
-    for i in np.argsort(-cov, kind="stable"):
-        if cov[i] <= 0 or len(picked) == k:
-            break
-        if all(abs(int(i) - j) >= gap for j in picked):
-            picked.append(int(i))
-    return [int(tl.frames[i]) for i in sorted(picked)]
+    order = [int(i) for i in np.argsort(-cov, kind="stable") if cov[i] > 0]
+    gap = max(1, len(cov) // max(k, 1))
+    while True:
+        picked: list[int] = []
+        for i in order:
+            if len(picked) == k:
+                break
+            if all(abs(i - j) >= gap for j in picked):
+                picked.append(i)
+        if len(picked) == min(k, len(order)) or gap == 1:
+            return [int(tl.frames[i]) for i in sorted(picked)]
+        gap = max(1, gap // 2)
 
 
 def _tile(rgb: np.ndarray, mask: np.ndarray, lens: np.ndarray | None, threshold: float,
