@@ -13,15 +13,24 @@ COLUMNS = ("frame", "gate", "rho", "n_valid", "relocalized", "keyframe", "track_
            "n_static", "path", "mapped", "transient_fraction")
 
 
+LENS_COLUMN = "lens_fraction"  # share of pixels called lens artefact; only with lens evidence
+
+
+def _share(x: float | None) -> str:
+    return "" if x is None else f"{x:.4f}"
+
+
 def write_frames_csv(path: str | Path, logs: Iterable) -> None:
+    logs = list(logs)
+    lens = any(getattr(lg, LENS_COLUMN, None) is not None for lg in logs)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
+    w.writerow(COLUMNS + ((LENS_COLUMN,) if lens else ()))
     for lg in logs:
-        w.writerow([lg.frame, int(lg.gate), f"{lg.rho:.4f}", lg.n_valid, int(lg.relocalized),
-                    int(lg.keyframe), f"{lg.track_ms:.1f}", f"{lg.map_ms:.1f}", lg.n_static,
-                    getattr(lg.path, "value", lg.path), int(lg.mapped),
-                    "" if lg.transient_fraction is None else f"{lg.transient_fraction:.4f}"])
+        row = [lg.frame, int(lg.gate), f"{lg.rho:.4f}", lg.n_valid, int(lg.relocalized),
+               int(lg.keyframe), f"{lg.track_ms:.1f}", f"{lg.map_ms:.1f}", lg.n_static,
+               getattr(lg.path, "value", lg.path), int(lg.mapped), _share(lg.transient_fraction)]
+        w.writerow(row + ([_share(lg.lens_fraction)] if lens else []))
     write_text_atomic(path, buf.getvalue())
 
 

@@ -70,7 +70,7 @@ class TransientWriter:
                 part.unlink()
 
     def __call__(self, tf) -> None:
-        write_alpha_exr(self.out_dir / MASK_DIR / mask_name(tf.frame), tf.alpha)
+        write_alpha_exr(self.out_dir / MASK_DIR / mask_name(tf.frame), tf.mask, tf.lens)
         self.buffer.append((int(tf.frame), _u8(tf.alpha), _u8(tf.rgb)))
 
     def commit(self, n_processed: int) -> None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 
@@ -28,7 +29,8 @@ from endomd_batch.slam.transient import (
     recycle,
 )
 from endomd_batch.splat import Camera, GaussianField, render
-from endomd_batch.splat.densify import densify_from_frame, prune
+from endomd_batch.splat.densify import densify_from_frame, prune_mask
+from endomd_batch.splat.field import remove_gaussians
 from endomd_batch.splat.render import (
     FieldRender,
     RenderResult,
@@ -47,6 +49,15 @@ class MapView:
     valid: torch.Tensor  # (H, W) bool
     world_to_camera: torch.Tensor  # (4, 4)
     position: int = -1  # frame-store position (keys the frame's transient set)
+    lens: torch.Tensor | None = None  # (H, W) lens evidence m_t in [0, 1] (slam/lens.py)
+    trust: torch.Tensor | None = None  # (H, W) static trust 1 − max(m_t, P(both fail))
+
+    def with_lens(self, lens: np.ndarray, untrusted: np.ndarray) -> MapView:
+        """Attach the frame's lens evidence (evidence is data: no gradient flows into it)."""
+        dev = self.depth.device
+        self.lens = torch.from_numpy(np.ascontiguousarray(lens)).to(dev, torch.float32)
+        self.trust = 1.0 - torch.from_numpy(np.ascontiguousarray(untrusted)).to(dev, torch.float32)
+        return self
 
     @classmethod
     def from_numpy(cls, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
@@ -76,18 +87,35 @@ def mapping_loss(out: RenderResult, view: MapView, cfg: EndoMDConfig) -> torch.T
 
     Pixels without depth (the far lumen past 100 mm, the scope's corners) are left out: the map
     cannot place geometry there, so fitting their colour would only pull Gaussians off surfaces.
+
+    With lens evidence (view.trust, view.lens): the static field's colour and depth terms are
+    weighted by its trust 1 − max(m, P(both fail)) — on an untrusted pixel the composite's colour
+    error still trains the transient field but reaches the static field only through α^t — and
+    the sparsity term by 1 − m, so the transient field is free to explain what the evidence
+    calls lens and is held back elsewhere.
     """
     m = view.valid
     n = m.sum().clamp_min(1)
-    l_rgb = (out.rgb - view.rgb).abs().sum(-1)[m].sum() / (3 * n)
+    err_rgb = (out.rgb - view.rgb).abs().sum(-1)
+    if view.trust is not None:
+        w = view.trust
+        if out.transient is not None:  # the static render detached where it is not trusted
+            held = composite(out.static_rgb.detach(), out.transient)
+            err_rgb = w * err_rgb + (1.0 - w) * (held - view.rgb).abs().sum(-1)
+        else:
+            err_rgb = w * err_rgb
+    l_rgb = err_rgb[m].sum() / (3 * n)
     err_d = (out.depth - view.depth).abs()
     d = cfg.decomposition
     if out.transient is not None and d.occlusion_aware_static:
         err_d = err_d * (1.0 - out.transient.alpha.detach())  # the static is hidden there
+    if view.trust is not None:
+        err_d = err_d * view.trust
     l_d = err_d[m].sum() / n
     loss = cfg.mapping.lambda_rgb * l_rgb + cfg.mapping.lambda_depth * l_d
     if out.transient is not None:
-        loss = (loss + d.w_transient * out.transient.alpha[m].sum() / n
+        a_t = out.transient.alpha if view.lens is None else out.transient.alpha * (1.0 - view.lens)
+        loss = (loss + d.w_transient * a_t[m].sum() / n
                 + d.w_background * (1.0 - out.alpha[m]).sum() / n)
     return loss
 
@@ -119,6 +147,9 @@ class StaticMapper:
         self.last_transient: TransientSet | None = None  # the previous processed frame's set
         self.last_gated = True  # whether that frame was mapped (gate open) or fitted alone
         self.mapped_frames = 0
+        # per static Gaussian: the frame-store position and pixel (v·W + u) it was densified
+        # from, so evidence that arrives later can remove what came from an artefact
+        self.provenance = torch.zeros((0, 2), dtype=torch.int64, device=device)
 
     @property
     def decomposition(self) -> bool:
@@ -137,6 +168,7 @@ class StaticMapper:
                 else last.state_dict()),
             "last_gated": self.last_gated,
             "mapped_frames": self.mapped_frames,
+            "provenance": self.provenance.detach().cpu().clone(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -155,6 +187,9 @@ class StaticMapper:
             self.last_transient = TransientSet.from_state_dict(last, d, self.device)
         self.last_gated = bool(state["last_gated"])
         self.mapped_frames = int(state["mapped_frames"])
+        prov = state.get("provenance")
+        self.provenance = (torch.full((len(self.field), 2), -1, dtype=torch.int64)
+                           if prov is None else prov).to(self.device)
 
     def render(self, world_to_camera: torch.Tensor):
         with torch.no_grad():
@@ -195,7 +230,8 @@ class StaticMapper:
                 with torch.no_grad():
                     prior = self.last_transient.render(self.camera, self.cfg.render).alpha
             ts = init_transient_set(view.position, view.rgb, view.depth, view.valid, self.camera,
-                                    view.world_to_camera, d, self.rng, prior_alpha=prior)
+                                    view.world_to_camera, d, self.rng, prior_alpha=prior,
+                                    lens=view.lens)
         self.transients[view.position] = ts
         self.last_transient = ts
         return ts
@@ -233,10 +269,14 @@ class StaticMapper:
             with torch.no_grad():  # no static Gaussian where the frame's set covers the view
                 covered = ts.render(self.camera, c.render).alpha >= 0.5
             depth = torch.where(covered, torch.zeros_like(depth), depth)
+        if view.trust is not None:  # safe mapping with evidence: none where untrusted
+            depth = torch.where(view.trust > 0.5, depth, torch.zeros_like(depth))
+        n_before = len(self.field)
         added = densify_from_frame(
             self.field, self._albedo(view, normals), depth, self.camera, view.world_to_camera,
             c.densify, render=before.static if before is not None else None, normals_cam=normals,
         )
+        self._record_provenance(n_before, view)
         loss_val, recycled = float("nan"), 0
         for _ in range(c.mapping.iterations):
             use_current = not window or self.rng.random() < c.mapping.current_frame_fraction
@@ -260,8 +300,50 @@ class StaticMapper:
         self.mapped_frames += 1
         pruned = 0
         if self.mapped_frames % c.mapping.prune_every_frames == 0:
-            pruned = prune(self.field, c.prune)
+            pruned = self._remove(prune_mask(self.field, c.prune))
         return MapStats(added, pruned, c.mapping.iterations, loss_val, recycled)
+
+    def _remove(self, mask: torch.Tensor) -> int:
+        """Remove the static Gaussians in `mask` (with their Adam moments and provenance)."""
+        n = int(mask.sum())
+        if n:
+            remove_gaussians(self.field, mask)
+            self.provenance = self.provenance[~mask.to(self.provenance.device)]
+        return n
+
+    def _record_provenance(self, n_before: int, view: MapView) -> None:
+        """The source pixel of each Gaussian densified from `view`: its mean projected back
+        into the view (densification back-projects pixel centres, so this is exact)."""
+        new = self.field.means.detach()[n_before:]
+        if len(new) == 0:
+            return
+        w2c = view.world_to_camera.detach().to(new)
+        p = new @ w2c[:3, :3].T + w2c[:3, 3]
+        cam = self.camera
+        z = p[:, 2].clamp_min(1e-9)
+        u = (cam.fx * p[:, 0] / z + cam.cx).round().long().clamp(0, cam.width - 1)
+        v = (cam.fy * p[:, 1] / z + cam.cy).round().long().clamp(0, cam.height - 1)
+        rows = torch.stack([torch.full_like(u, view.position), v * cam.width + u], 1)
+        self.provenance = torch.cat([self.provenance, rows.to(self.provenance.device)])
+
+    def forget_lens_pixels(self, lens_mask: np.ndarray, last_scene: np.ndarray, position: int,
+                           window: int) -> int:
+        """Retroactive clean-up of first sight: remove the static Gaussians densified within
+        the last `window` frames from a pixel that is now called lens artefact (`lens_mask`,
+        dilated by one pixel: a Gaussian covers its pixel's neighbours) and that was not
+        confirmed as tissue since (`last_scene`: per pixel, the position it last was). The
+        artefact is fixed to the lens, so it sat on the same pixels when those frames were
+        densified. Returns how many were removed."""
+        if window <= 0 or not lens_mask.any() or len(self.field) == 0:
+            return 0
+        grown = cv2.dilate(lens_mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        flat = torch.from_numpy(grown.reshape(-1)).to(self.provenance.device)
+        since = torch.from_numpy(last_scene.reshape(-1)).to(self.provenance.device)
+        src, pix = self.provenance[:, 0], self.provenance[:, 1]
+        ok = pix >= 0
+        pix_c = pix.clamp_min(0)
+        hit = ok & flat[pix_c] & (src > since[pix_c]) & (src >= position - window)
+        return self._remove(hit.to(self.field.device))
 
     def fit_transient_only(self, view: MapView) -> MapStats:
         """Gate closed: the static field stays frozen; fit only this frame's transient set over

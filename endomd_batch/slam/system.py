@@ -45,6 +45,7 @@ from endomd_batch.geometry.icp import icp_point_to_plane
 from endomd_batch.geometry.se3 import from_rt, inv, rotation_angle_deg
 from endomd_batch.matching.base import Matches, MatchImage
 from endomd_batch.slam.gate import gate
+from endomd_batch.slam.lens import LensEvidence, LensMaps
 from endomd_batch.slam.mapper import MapView, StaticMapper
 from endomd_batch.slam.memory import Keyframe, KeyframeBank
 from endomd_batch.slam.motion import interpolate, mean_velocity, scale_motion
@@ -88,6 +89,7 @@ class FrameLog:
     path: FramePath
     mapped: bool
     transient_fraction: float | None = None  # share of pixels with α^t > 0.5 (None: no field)
+    lens_fraction: float | None = None  # share of pixels called lens artefact (None: no evidence)
 
 
 @dataclass(frozen=True)
@@ -96,8 +98,20 @@ class TransientFrame:
 
     position: int
     frame: int  # original frame index
-    alpha: np.ndarray  # (H, W) float32 α^t in [0, 1]
+    alpha: np.ndarray  # (H, W) float32 α^t in [0, 1] (zeros without the transient field)
     rgb: np.ndarray  # (H, W, 3) float32 premultiplied transient colour Î^t
+    lens: np.ndarray | None = None  # (H, W) float32 soft lens evidence m_t (None: evidence off)
+    lens_mask: np.ndarray | None = None  # (H, W) bool: called lens artefact
+
+    @property
+    def mask(self) -> np.ndarray:
+        """The transient mask the tool stands behind (the EXR's Y channel): α^t without lens
+        evidence; with it, max(α^t, m_t) where m_t calls the pixel lens artefact and α^t
+        elsewhere — the field may claim what the evidence cannot see (little flow, no texture),
+        and the evidence's soft values below its threshold are not a claim."""
+        if self.lens is None:
+            return self.alpha
+        return np.where(self.lens_mask, np.maximum(self.alpha, self.lens), self.alpha)
 
 
 @dataclass
@@ -149,13 +163,25 @@ class SlamSystem:
         # α^t of the previous frame, rendered in its view (Eq. 1); None until the field exists
         self.transient_alpha_prev: np.ndarray | None = None
         self.on_transient = on_transient
+        le = cfg.decomposition.lens_evidence
+        self.lens = LensEvidence(le, self.K, width, height) if le.enabled else None
 
     # -- helpers ------------------------------------------------------------------------------
     def _track(self, ref_img: MatchImage, ref_depth: DepthView, img: MatchImage,
                dv: DepthView) -> TrackResult:
         m = self.matcher.match(ref_img, img)
         return track(m, dv, ref_depth, self.K, self.cfg.tracking, self.cfg.matching.grid_step_px,
-                     transient_alpha=self.transient_alpha_prev)
+                     transient_alpha=self._tracking_mask())
+
+    def _tracking_mask(self) -> np.ndarray | None:
+        """What Eq. 1 down-weights: α^t_{t−1}, and with lens evidence max(m, α^t_{t−1}), m the
+        evidence after frame t−1 (an artefact stays at its pixels, so it carries to frame t,
+        whose own evidence needs its pose)."""
+        if self.lens is None:
+            return self.transient_alpha_prev
+        m = self.lens.maps.lens
+        a = self.transient_alpha_prev
+        return m if a is None else np.maximum(a, m)
 
     def _gate(self, r: TrackResult) -> bool:
         return r.solved and gate(r.rho, r.n_valid, self.cfg.gate)
@@ -204,34 +230,50 @@ class SlamSystem:
                 or np.linalg.norm(rel[:3, 3]) > t.keyframe_max_translation_mm
                 or rotation_angle_deg(rel[:3, :3]) > t.keyframe_max_rotation_deg)
 
-    def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool, static: bool
-             ) -> tuple[float, float | None]:
+    def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool, static: bool,
+             lens: LensMaps | None) -> float:
         """Map the frame (static + its transient set) or, when `static` is False, fit only its
-        transient set; then hand on its transient render. Returns (ms, transient fraction)."""
+        transient set. Returns ms."""
         t0 = time.perf_counter()
         view = MapView.from_numpy(f.rgb, f.depth, f.valid, pose, self.device, f.position)
+        if lens is not None:
+            view.with_lens(lens.lens, lens.untrusted)
         if static:
+            if lens is not None:
+                self.mapper.forget_lens_pixels(
+                    lens.lens_mask, self.lens.last_scene, f.position,
+                    self.cfg.decomposition.lens_evidence.provisional_window_frames)
             self.mapper.map_frame(view, list(self.window))
             if is_keyframe and self.cfg.mapping.window_keyframes > 0:
                 self.window.append(view)
         else:
             self.mapper.fit_transient_only(view)
-        fraction = self._transient_out(f)
-        self.mapper.release_transients(v.position for v in self.window)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
-        return (time.perf_counter() - t0) * 1000.0, fraction
+        return (time.perf_counter() - t0) * 1000.0
 
-    def _transient_out(self, f: Frame) -> float | None:
+    def _transient_out(self, f: Frame, lens: LensMaps | None) -> float | None:
+        """Hand on the frame's transient render (and lens evidence) to `on_transient`; returns
+        the share of pixels with α^t > 0.5, or None without a transient field."""
         tr = self.mapper.transient_render(f.position)
-        if tr is None:
+        self.mapper.release_transients(v.position for v in self.window)
+        if tr is None and lens is None:
             return None
-        alpha = tr.alpha.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
-        self.transient_alpha_prev = alpha
+        h, w = self.camera.height, self.camera.width
+        if tr is None:
+            alpha, rgb = np.zeros((h, w), np.float32), None
+        else:
+            alpha = tr.alpha.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
+            self.transient_alpha_prev = alpha
         if self.on_transient is not None:
-            rgb = tr.rgb.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
-            self.on_transient(TransientFrame(f.position, f.index, alpha, rgb))
-        return float((alpha > 0.5).mean())
+            if tr is not None:
+                rgb = tr.rgb.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
+            else:
+                rgb = np.zeros((h, w, 3), np.float32)
+            self.on_transient(TransientFrame(
+                f.position, f.index, alpha, rgb,
+                None if lens is None else lens.lens, None if lens is None else lens.lens_mask))
+        return None if tr is None else float((alpha > 0.5).mean())
 
     def _track_map_view(self, pose: np.ndarray, img: MatchImage, dv: DepthView) -> _Candidate:
         """Render the static map at `pose` and align the frame's depth to the rendered depth
@@ -343,15 +385,21 @@ class SlamSystem:
             torch.cuda.synchronize(self.device)
         track_ms = (time.perf_counter() - t0) * 1000.0
         mapped = ok or not memory
-        map_ms, fraction = 0.0, None
+        lens = None
+        if self.lens is not None:  # evidence from the frame's own pose, only when reliable
+            lens = self.lens.update(self.lens.frame(f.position, f.rgb, f.depth, f.valid, pose),
+                                    reliable=ok)
+        map_ms = 0.0
         if mapped or self.mapper.decomposition:
-            map_ms, fraction = self._map(f, pose, is_kf, static=mapped)
+            map_ms = self._map(f, pose, is_kf, static=mapped, lens=lens)
+        fraction = self._transient_out(f, lens)
         self.prev = (img, dv)
         log = FrameLog(
             frame=f.index, position=f.position, gate=ok, rho=float(rho), n_valid=int(n_valid),
             relocalized=reloc, keyframe=is_kf, track_ms=track_ms, map_ms=map_ms,
             n_static=len(self.mapper.field), path=path, mapped=mapped,
             transient_fraction=fraction,
+            lens_fraction=None if lens is None else float(lens.lens_mask.mean()),
         )
         self.logs.append(log)
         return log
@@ -419,6 +467,7 @@ class SlamSystem:
             "last_rho": float(self._last_rho),
             "last_n_valid": int(self._last_n_valid),
             "mapper": self.mapper.state_dict(),
+            "lens": None if self.lens is None else self.lens.state_dict(),
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
         }
@@ -468,6 +517,9 @@ class SlamSystem:
         self.transient_alpha_prev = None if a is None else n(a)
         self._last_rho, self._last_n_valid = float(state["last_rho"]), int(state["last_n_valid"])
         self.mapper.load_state_dict(state["mapper"])
+        if self.lens is not None:
+            self.lens.load_state_dict(state["lens"], lambda p: (frame(p).rgb, frame(p).depth,
+                                                                frame(p).valid))
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
 

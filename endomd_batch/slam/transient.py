@@ -87,19 +87,24 @@ def sample_pixels(valid: torch.Tensor, n: int, rng: np.random.Generator,
 
 
 def initial_scale_mm(depth_mm: torch.Tensor, camera: Camera, n: int,
-                     settings: DecompositionSettings) -> torch.Tensor:
+                     settings: DecompositionSettings, area_px: float | None = None
+                     ) -> torch.Tensor:
     """One sigma in mm at each depth: `scale_factor` × the mean spacing (px) of n samples spread
-    over the frame, so the set can cover the frame at any N_t and resolution."""
-    spacing_px = math.sqrt(camera.width * camera.height / n)
+    over the frame (or over `area_px` pixels), so the set can cover the frame at any N_t and
+    resolution."""
+    area = camera.width * camera.height if area_px is None else area_px
+    spacing_px = math.sqrt(area / n)
     return settings.scale_factor * spacing_px * depth_mm / camera.focal_mean
 
 
 def new_params(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_mm: torch.Tensor,
                camera: Camera, world_to_camera: torch.Tensor, n_total: int,
-               settings: DecompositionSettings) -> dict[str, torch.Tensor]:
+               settings: DecompositionSettings, area_px: float | None = None
+               ) -> dict[str, torch.Tensor]:
     """Parameters of transient Gaussians at pixels (v, u): on the surface, the frame's colour,
-    the small initial opacity, sized for a set of n_total."""
-    scale = initial_scale_mm(depth_mm[v, u], camera, n_total, settings)
+    the small initial opacity, sized for a set of n_total spread over the frame (or over
+    `area_px` pixels)."""
+    scale = initial_scale_mm(depth_mm[v, u], camera, n_total, settings, area_px)
     return pixel_gaussians(v, u, rgb, depth_mm, camera, world_to_camera, scale,
                            settings.initial_opacity, isotropic=settings.field.isotropic)
 
@@ -110,19 +115,42 @@ MAX_PRIOR_OPACITY = 0.99  # keeps a carried opacity's logit finite and its gradi
 def init_transient_set(position: int, rgb: torch.Tensor, depth_mm: torch.Tensor,
                        valid: torch.Tensor, camera: Camera, world_to_camera: torch.Tensor,
                        settings: DecompositionSettings, rng: np.random.Generator,
-                       prior_alpha: torch.Tensor | None = None) -> TransientSet:
+                       prior_alpha: torch.Tensor | None = None,
+                       lens: torch.Tensor | None = None) -> TransientSet:
     """A frame's N_t transient Gaussians, back-projected from valid pixels drawn uniformly (Eq. 8).
 
     `prior_alpha` (H, W): the previous frame's rendered α^t (carry_as = alpha). Lens artefacts
     stay at their pixels, so each Gaussian starts at the opacity the previous frame's transient
     field had at its pixel, never below the small initial opacity.
+
+    `lens` (H, W): the frame's lens evidence m_t. Up to `lens_evidence.transient_seed_share` of
+    the N_t are drawn on the pixels it calls lens artefact, each with opacity m_t there (or the
+    carried prior, whichever is larger); the rest are drawn as the paper samples.
     """
     n = settings.transient_per_frame
-    v, u = sample_pixels(valid, n, rng)
+    le = settings.lens_evidence
+    seeded = None if lens is None else valid & (lens >= le.threshold)
+    n_lens = 0 if seeded is None else min(int(seeded.sum()), int(le.transient_seed_share * n))
     w2c = world_to_camera.detach()
-    params = new_params(v, u, rgb, depth_mm, camera, w2c, n, settings)
-    if prior_alpha is not None:
-        a = prior_alpha.detach()[v, u].to(params["logit_opacities"])
+    if n_lens > 0:
+        # the seeds cover the region called lens, so they are sized for it: sized for the
+        # frame, they would spill over the tissue around it
+        v1, u1 = sample_pixels(seeded, n_lens, rng)
+        v2, u2 = sample_pixels(valid, n - n_lens, rng)
+        v, u = torch.cat([v1, v2]), torch.cat([u1, u2])
+        p1 = new_params(v1, u1, rgb, depth_mm, camera, w2c, n_lens, settings,
+                        area_px=float(seeded.sum()))
+        p2 = new_params(v2, u2, rgb, depth_mm, camera, w2c, n, settings)
+        params = {k: torch.cat([p1[k], p2[k]]) for k in p1}
+    else:
+        v, u = sample_pixels(valid, n, rng)
+        params = new_params(v, u, rgb, depth_mm, camera, w2c, n, settings)
+    if prior_alpha is not None or n_lens > 0:
+        a = torch.full_like(params["logit_opacities"], settings.initial_opacity)
+        if prior_alpha is not None:
+            a = prior_alpha.detach()[v, u].to(a)
+        if n_lens > 0:
+            a = torch.maximum(a, lens.detach()[v, u].to(a))
         params["logit_opacities"] = torch.logit(a.clamp(settings.initial_opacity,
                                                         MAX_PRIOR_OPACITY))
     return TransientSet(position, GaussianField(params, settings.field), w2c.clone())

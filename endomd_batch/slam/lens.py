@@ -1,0 +1,289 @@
+"""Lens evidence m_t(u): camera-attached artefacts told from the tissue by how they move.
+
+A drop or a piece of debris on the lens stays at its pixel while the camera moves; the tissue
+moves with the rigid flow that the frame's depth D_t, the intrinsics K and the tracked poses
+predict. Both motions are known per pixel, so each pixel can be asked which of two hypotheses
+explains it, on the raw frames, with no learned weights and no static model:
+
+  scene  I_t(u) ≈ I_{t−k}(u + f(u)),  f the rigid flow from D_t, K and T_{t−k}^{-1} T_t
+  lens   I_t(u) ≈ I_{t−k}(u)
+
+for gaps k (frames) to earlier *reliable* frames. Appearance is compared with a zero-mean
+normalised cross-correlation (NCC) of small patches of the high-passed log image: the scope's
+light moves with it, so brightness changes smoothly with distance and angle — a multiplicative
+field that the log turns into an additive one and the high-pass removes, and whatever gain and
+offset remain inside a patch the NCC ignores. (Without the high-pass the image-fixed shading of
+the periphery would itself look camera-attached.)
+
+A pixel abstains (no evidence either way) where the two hypotheses predict nearly the same patch
+(rigid flow below `min_flow_px`), where its patch has no texture, where the warp leaves the valid
+image of frame t−k or lands on a surface that frame could not see (occlusion), and on frames
+whose pose is not reliable (gate closed). Evidence accumulates in image coordinates — where the
+artefact stays — as log-odds that decay toward the prior with a half-life in frames, so it builds
+over a few frames and fades once a flush has washed the lens. "Both hypotheses fail" (the inside
+of a refracting drop, which shows a moving, magnified scene; a specular highlight; a new
+artefact whose earlier frames showed tissue) accumulates as a second log-odds field: such pixels
+are not trusted by the static map even while they are not called lens. Closed rims of lens
+evidence have their interiors filled (a drop's rim is fixed; its inside refracts the moving
+scene).
+
+All functions are pure except `LensEvidence`, the accumulator, whose whole state is in
+`state_dict` (arrays and frame positions; the frames themselves are re-read on resume).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from endomd_batch.config.models import LensEvidenceSettings
+from endomd_batch.geometry.se3 import inv
+
+_LOG_EPS = 1.0 / 255.0  # one grey level: keeps log() finite on black pixels
+
+
+@dataclass(frozen=True)
+class LensFrame:
+    """One frame as the evidence reads it (a reliable frame of the history, or the current)."""
+
+    position: int  # frame-store position
+    texture: np.ndarray  # (H, W) float32 high-passed log intensity (see `texture_image`)
+    depth: np.ndarray  # (H, W) mm
+    valid: np.ndarray  # (H, W) bool: valid depth inside the scope's view
+    pose: np.ndarray  # (4, 4) camera-to-world
+
+
+@dataclass(frozen=True)
+class PairEvidence:
+    """What one earlier frame says about each pixel of the current one."""
+
+    lens_ncc: np.ndarray  # (H, W) NCC of the lens hypothesis
+    scene_ncc: np.ndarray  # (H, W) NCC of the scene hypothesis
+    usable: np.ndarray  # (H, W) bool: the pixel does not abstain for this pair
+    flow_px: np.ndarray  # (H, W) rigid-flow magnitude
+
+
+@dataclass(frozen=True)
+class LensMaps:
+    """The evidence after frame t, in frame t's pixels."""
+
+    lens: np.ndarray  # (H, W) float32 m_t in [0, 1] (soft; filled rims carry their rim's value)
+    lens_mask: np.ndarray  # (H, W) bool: called lens artefact (m_t ≥ threshold, rims filled)
+    untrusted: np.ndarray  # (H, W) float32 in [0, 1]: max(m_t, P(both fail)) — static weight 1 − this
+    scene_confirmed: np.ndarray  # (H, W) bool: this frame's evidence said "tissue" here
+
+
+def texture_image(rgb: np.ndarray, sigma_px: float) -> np.ndarray:
+    """High-passed log grey image: log I − G_σ * log I (float32). Smooth multiplicative shading
+    (the scope's light: falloff with distance, Lambert's cosine, vignetting) is removed; texture
+    finer than σ stays."""
+    grey = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    log = np.log(grey / 255.0 + _LOG_EPS)
+    return log - cv2.GaussianBlur(log, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+
+
+def patch_ncc(a: np.ndarray, b: np.ndarray, patch_px: int, noise: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(NCC, std of a) over square patches of side `patch_px` centred on every pixel.
+
+    NCC = cov(a, b) / sqrt((var a + σ²)(var b + σ²)): zero-mean, so per-patch gain and offset
+    do not matter; σ = `noise` regularises it, so a flat patch correlates with nothing (≈ 0)
+    instead of with noise."""
+    k = (patch_px, patch_px)
+    box = lambda x: cv2.boxFilter(x, cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT)  # noqa: E731
+    ma, mb = box(a), box(b)
+    va = np.maximum(box(a * a) - ma * ma, 0.0)
+    vb = np.maximum(box(b * b) - mb * mb, 0.0)
+    cov = box(a * b) - ma * mb
+    s2 = np.float32(noise * noise)
+    return cov / np.sqrt((va + s2) * (vb + s2)), np.sqrt(va)
+
+
+def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each pixel's surface point of the current frame lands in an earlier frame.
+
+    Returns (map_x, map_y, z_prev): the earlier frame's pixel coordinates (float32, for
+    cv2.remap) and the point's depth there; `cur_to_prev` maps current camera coordinates to the
+    earlier camera's (T_{t−k}^{-1} T_t)."""
+    h, w = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u = np.arange(w, dtype=np.float64)[None, :]
+    v = np.arange(h, dtype=np.float64)[:, None]
+    z = depth.astype(np.float64)
+    x, y = (u - cx) / fx * z, (v - cy) / fy * z
+    R, t = cur_to_prev[:3, :3], cur_to_prev[:3, 3]
+    xp = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+    yp = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+    zp = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+    safe = np.where(zp > 1e-6, zp, np.inf)
+    return ((fx * xp / safe + cx).astype(np.float32), (fy * yp / safe + cy).astype(np.float32),
+            zp.astype(np.float32))
+
+
+def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenceSettings
+                  ) -> PairEvidence:
+    """The two hypotheses for every pixel of `cur` against the earlier frame `prev`."""
+    h, w = cur.depth.shape
+    map_x, map_y, z_prev = rigid_flow(cur.depth, K, inv(prev.pose) @ cur.pose)
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    flow = np.hypot(map_x - uu, map_y - vv)
+    inside = (map_x >= 0) & (map_x <= w - 1) & (map_y >= 0) & (map_y <= h - 1)
+    warped = cv2.remap(prev.texture, map_x, map_y, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    # the earlier frame must have seen the point: valid there, and not hidden behind a nearer
+    # surface (its depth at the landing pixel agrees with the point's depth)
+    seen_valid = cv2.remap(prev.valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    seen_depth = cv2.remap(prev.depth.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    visible = np.abs(seen_depth - z_prev) <= s.occlusion_rel_tol * np.maximum(z_prev, 1e-6)
+    warp_ok = cur.valid & inside & seen_valid & visible & np.isfinite(map_x)
+    both_ok = warp_ok & prev.valid
+    # a patch is only as good as its worst pixel: shrink the usable set by the patch radius
+    r = s.patch_px // 2
+    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    both_ok = cv2.erode(both_ok.astype(np.uint8), kernel, borderValue=0).astype(bool)
+    scene, std = patch_ncc(cur.texture, warped, s.patch_px, s.noise_std)
+    lens, _ = patch_ncc(cur.texture, prev.texture, s.patch_px, s.noise_std)
+    usable = both_ok & (flow >= s.min_flow_px) & (std >= s.min_texture_std)
+    return PairEvidence(lens, scene, usable, flow)
+
+
+def fill_rims(mask: np.ndarray, max_area_px: int) -> np.ndarray:
+    """`mask` with its enclosed holes of at most `max_area_px` pixels filled (a drop's fixed rim
+    around its refracting inside). Holes touching the image border are never filled."""
+    holes = (~mask).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
+    if n <= 1:
+        return mask.copy()
+    h, w = mask.shape
+    x, y, bw, bh, area = (stats[:, i] for i in range(5))
+    touches = (x == 0) | (y == 0) | (x + bw == w) | (y + bh == h)
+    fill = ~touches & (area <= max_area_px)
+    fill[0] = False
+    return mask | fill[labels]
+
+
+def _logit(p: float) -> float:
+    return float(np.log(p / (1.0 - p)))
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return (1.0 / (1.0 + np.exp(-x))).astype(np.float32)
+
+
+class LensEvidence:
+    """Accumulates lens evidence over a sequence (decaying log-odds in image coordinates)."""
+
+    def __init__(self, settings: LensEvidenceSettings, K: np.ndarray, width: int, height: int):
+        self.s = settings
+        self.K = np.asarray(K, np.float64)
+        self.shape = (height, width)
+        self.prior = _logit(settings.prior)
+        self.decay = 0.5 ** (1.0 / settings.half_life_frames)
+        self.history: deque[LensFrame] = deque(maxlen=max(settings.gaps_frames))
+        self.lens_log_odds = np.full(self.shape, self.prior, np.float32)
+        self.fail_log_odds = np.full(self.shape, self.prior, np.float32)
+        # frame-store position at which each pixel was last confirmed to show tissue (−1: never)
+        self.last_scene = np.full(self.shape, -1, np.int64)
+        self.maps = self._maps(np.zeros(self.shape, bool))
+
+    # -- the per-frame update --------------------------------------------------------------------
+    def frame(self, position: int, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
+              pose: np.ndarray) -> LensFrame:
+        return LensFrame(position, texture_image(rgb, self.s.highpass_sigma_px),
+                         np.asarray(depth, np.float32), np.asarray(valid, bool),
+                         np.asarray(pose, np.float64))
+
+    def update(self, cur: LensFrame, reliable: bool) -> LensMaps:
+        """Decay, add frame t's evidence (only when its pose is reliable), and keep the frame as
+        history when reliable. Returns (and keeps as `maps`) the evidence after frame t."""
+        s = self.s
+        self.lens_log_odds = self.prior + self.decay * (self.lens_log_odds - self.prior)
+        self.fail_log_odds = self.prior + self.decay * (self.fail_log_odds - self.prior)
+        confirmed = np.zeros(self.shape, bool)
+        if reliable:
+            confirmed = self._add(cur)
+            self.history.append(cur)
+        lim = s.max_log_odds
+        np.clip(self.lens_log_odds, -lim, lim, out=self.lens_log_odds)
+        np.clip(self.fail_log_odds, -lim, lim, out=self.fail_log_odds)
+        self.last_scene[confirmed] = cur.position
+        self.maps = self._maps(confirmed)
+        return self.maps
+
+    def _add(self, cur: LensFrame) -> np.ndarray:
+        by_pos = {f.position: f for f in self.history}
+        h, w = self.shape
+        score_sum = np.zeros((h, w), np.float32)
+        n_decisive = np.zeros((h, w), np.int32)
+        any_fail = np.zeros((h, w), bool)
+        for k in self.s.gaps_frames:
+            prev = by_pos.get(cur.position - k)
+            if prev is None:
+                continue
+            ev = pair_evidence(cur, prev, self.K, self.s)
+            best = np.maximum(ev.lens_ncc, ev.scene_ncc)
+            decisive = ev.usable & (best >= self.s.match_ncc)
+            diff = np.clip((ev.lens_ncc - ev.scene_ncc) / self.s.ncc_difference_scale, -1.0, 1.0)
+            score_sum += np.where(decisive, diff, 0.0)
+            n_decisive += decisive
+            any_fail |= ev.usable & (best < self.s.fail_ncc)
+        decided = n_decisive > 0
+        score = np.where(decided, score_sum / np.maximum(n_decisive, 1), 0.0).astype(np.float32)
+        beta = self.s.evidence_per_frame
+        self.lens_log_odds += beta * score
+        # neither hypothesis explains the patch in any usable pair: untrusted; explained: trusted
+        fail = any_fail & ~decided
+        self.fail_log_odds += beta * (fail.astype(np.float32) - decided.astype(np.float32))
+        return decided & (score <= -0.5)
+
+    def _maps(self, confirmed: np.ndarray) -> LensMaps:
+        s = self.s
+        m = _sigmoid(self.lens_log_odds)
+        called = m >= s.threshold
+        max_area = int(s.fill_max_area_fraction * self.shape[0] * self.shape[1])
+        filled = fill_rims(called, max_area)
+        new = filled & ~called
+        if new.any():  # the inside of a closed rim takes the rim's mean evidence
+            n, labels = cv2.connectedComponents(filled.astype(np.uint8), connectivity=8)
+            sums = np.bincount(labels[called], weights=m[called], minlength=n)
+            counts = np.bincount(labels[called], minlength=n)
+            rim = (sums / np.maximum(counts, 1)).astype(np.float32)
+            m = np.where(new, np.maximum(m, rim[labels]), m)
+        untrusted = np.maximum(m, _sigmoid(self.fail_log_odds))
+        return LensMaps(m, filled, untrusted.astype(np.float32), confirmed)
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        t = lambda a: torch.from_numpy(np.array(a, copy=True))  # noqa: E731
+        return {
+            "history": [(int(f.position), t(f.pose)) for f in self.history],
+            "lens_log_odds": t(self.lens_log_odds),
+            "fail_log_odds": t(self.fail_log_odds),
+            "last_scene": t(self.last_scene),
+            "confirmed": t(self.maps.scene_confirmed),
+        }
+
+    def load_state_dict(self, state: dict,
+                        frame_at: Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]
+                        ) -> None:
+        """`frame_at(position)` returns that frame's (rgb, depth, valid) from the same store."""
+        self.history.clear()
+        for pos, pose in state["history"]:
+            rgb, depth, valid = frame_at(int(pos))
+            self.history.append(self.frame(int(pos), rgb, depth, valid, _np(pose)))
+        self.lens_log_odds = _np(state["lens_log_odds"]).astype(np.float32)
+        self.fail_log_odds = _np(state["fail_log_odds"]).astype(np.float32)
+        self.last_scene = _np(state["last_scene"]).astype(np.int64)
+        self.maps = self._maps(_np(state["confirmed"]).astype(bool))
+
+
+def _np(x) -> np.ndarray:
+    return x.numpy().copy() if isinstance(x, torch.Tensor) else np.array(x, copy=True)
