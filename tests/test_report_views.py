@@ -108,8 +108,11 @@ def test_a_mesh_over_the_budget_is_decimated_with_its_vertex_colours(tmp_path):
     assert n == n_in and 0 < len(dt) <= 60_000
     assert dt.max() < len(dv) and len(dc) == len(dv)
     assert np.abs(dc - colour(dv)).max() < 0.03  # colours still follow the surface
-    (sv, st, _), _ = decimated_mesh(tmp_path / "big.ply", 5_000)
-    assert len(st) <= 5_000 and len(sv) < len(dv)
+    # far over the budget: vertex clustering first, then the quadric; colours still kept
+    (sv, st, sc), _ = decimated_mesh(tmp_path / "big.ply", 5_000)
+    assert 2_500 < len(st) <= 5_000 and len(sv) < len(dv)
+    assert np.abs(sc - colour(sv)).max() < 0.05
+    assert np.abs(np.linalg.norm(sv, axis=1) - 10.0).max() < 0.3  # still the sphere
 
 
 def test_ground_truth_is_brought_into_the_maps_frame(tmp_path):

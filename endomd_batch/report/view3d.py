@@ -21,6 +21,7 @@ from endomd_batch.export.tum import read_tum
 
 MAX_TRIANGLES = 60_000
 MAX_POINTS = 60_000
+CLUSTER_FIRST = 4  # meshes over 4 × the triangle budget are vertex-clustered before the quadric
 # see-through by default: the scope moves inside the tube, so an opaque mesh hides the path
 MESH_OPACITY = 0.5
 DIV_ID = "view3d"
@@ -39,12 +40,21 @@ class SceneData:
 
 
 def decimated_mesh(path: Path, max_triangles: int = MAX_TRIANGLES):
-    """(vertices, triangles, colours) of mesh.ply with at most max_triangles; triangles before."""
+    """(vertices, triangles, colours) of mesh.ply with at most max_triangles (open3d's quadric
+    decimation, vertex colours kept), and the triangle count before."""
     import open3d as o3d
 
     mesh = o3d.io.read_triangle_mesh(str(path))
     n_in = len(mesh.triangles)
-    if n_in > max_triangles:
+    if n_in > CLUSTER_FIRST * max_triangles:
+        # the quadric is the slow part on a big mesh (1.1 M triangles: 44 s alone, 14 s after
+        # clustering, measured on a shared 2-core CPU): cluster first (vertices and colours
+        # averaged) to about CLUSTER_FIRST × the budget, with a cell whose area matches that
+        # many triangles (a triangle ≈ half a cell's square)
+        cell = float(np.sqrt(2.0 * mesh.get_surface_area() / (CLUSTER_FIRST * max_triangles)))
+        mesh = mesh.simplify_vertex_clustering(
+            voxel_size=cell, contraction=o3d.geometry.SimplificationContraction.Average)
+    if len(mesh.triangles) > max_triangles:
         mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(max_triangles))
         mesh.remove_unreferenced_vertices()
     v = np.asarray(mesh.vertices, np.float64)
