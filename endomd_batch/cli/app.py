@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import sys
 
 import typer
 
 from endomd_batch.errors import EndoMDError
+
+# OSErrors that name a path and that the user can act on (the command's own checks, in
+# endomd_batch.paths, catch most of them before any work; this is the net for the rest)
+_USER_PATH_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT,
+                     errno.EISDIR, errno.ENOTDIR, errno.ENOENT, errno.ENAMETOOLONG, errno.EEXIST}
+_NAMELESS_OK = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}  # a write() names no file
 
 app = typer.Typer(
     name="endomd-batch",
@@ -35,6 +42,17 @@ def main() -> None:
             sys.exit(rc)
     except EndoMDError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except OSError as exc:
+        # a path the user gave that cannot be written or read (a folder where a file goes, a
+        # read-only filesystem, a full disk, no permission): one line, like bad input
+        if exc.errno not in _USER_PATH_ERRNOS or (exc.filename is None
+                                                  and exc.errno not in _NAMELESS_OK):
+            raise
+        # a rename (temp file → the user's path) names the destination second
+        name = exc.filename2 if exc.filename2 is not None else exc.filename
+        where = "" if name is None else f"{name}: "
+        print(f"error: {where}{exc.strerror}", file=sys.stderr)
         sys.exit(2)
     except (typer.Abort, KeyboardInterrupt):
         print("aborted", file=sys.stderr)

@@ -9,6 +9,7 @@ from rich.console import Console
 
 from endomd_batch.cli.app import app
 from endomd_batch.errors import InputError
+from endomd_batch.paths import writable_file
 
 
 def _is_sequence_dir(p: Path) -> bool:
@@ -53,6 +54,10 @@ def evaluate(
     if not dirs:
         raise InputError("no sequence outputs here (no trajectory.txt or frames.csv, nor in its "
                          "sub-folders)", output)
+    for d in dirs:  # metrics.json in each, summary.csv at the root: say now if they cannot be
+        writable_file(d / "metrics.json", "metrics file")
+    if not single:
+        writable_file(output / "summary.csv", "summary table")
     console = Console(stderr=True)
     for d in dirs:
         if config is not None or set_:

@@ -12,6 +12,7 @@ from endomd_batch.batch.stages import JobSpec, execute
 from endomd_batch.cli.app import app
 from endomd_batch.config import load_config
 from endomd_batch.errors import InputError
+from endomd_batch.paths import writable_file
 
 
 def sequence_dirs(path: Path) -> list[Path]:
@@ -35,7 +36,10 @@ def export(
     """Re-export from each run's saved state (static PLY, trajectory, frames.csv, config.yaml)."""
     console = Console(stderr=True)
     failed = 0
-    for out in sequence_dirs(path):
+    dirs = sequence_dirs(path)
+    for out in dirs:  # before any work: every mesh can be written
+        writable_file(out / "mesh.ply", "mesh")
+    for out in dirs:
         cfg = load_config(out / "config.yaml", list(set_))
         spec = JobSpec(out.name, "export", "", str(out), None, None,
                        cfg.model_dump(mode="json"), force=True)

@@ -9,6 +9,7 @@ from rich.console import Console
 
 from endomd_batch.cli.app import app
 from endomd_batch.errors import InputError
+from endomd_batch.paths import writable_dir
 
 
 @app.command()
@@ -25,6 +26,7 @@ def report(
 
     if not output_root.is_dir():
         raise InputError("output root not found", output_root)
+    writable_dir(output_root / "report", "report folder")
     console = Console(stderr=True)
     if evaluate_missing:
         for d in sorted(p for p in output_root.iterdir() if p.is_dir()):

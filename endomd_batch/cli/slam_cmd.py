@@ -10,6 +10,7 @@ from rich.console import Console
 from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.cli.app import app
 from endomd_batch.config import load_config
+from endomd_batch.paths import writable_dir
 
 
 @app.command()
@@ -21,6 +22,7 @@ def slam(
 ) -> None:
     """Track, gate, relocalize and map one sequence; write the per-sequence output contract."""
     cfg = load_config(config, list(set_))
+    writable_dir(out)
     console = Console(stderr=True)
     with console.status("slam…") as status:
         def progress(done, total, log):

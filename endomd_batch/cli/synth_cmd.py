@@ -12,6 +12,7 @@ from rich.console import Console
 from endomd_batch.cli.app import app
 from endomd_batch.config.loader import _format_validation_error, parse_set_options
 from endomd_batch.errors import ConfigError
+from endomd_batch.paths import writable_dir
 
 
 @app.command()
@@ -46,6 +47,7 @@ def synth(
         spec = SynthSpec.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_format_validation_error(exc), "synth options") from None
+    writable_dir(out_root, "dataset root")
     console = Console(stderr=True)
     with console.status(f"generating {spec.name} ({spec.frames} frames, {spec.width}x{spec.height})"):
         result = generate_sequence(out_root, spec)

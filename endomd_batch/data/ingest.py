@@ -37,6 +37,7 @@ from endomd_batch.data.undistort import (
     remap_rgb,
 )
 from endomd_batch.errors import InputError
+from endomd_batch.paths import writable_file
 
 
 @dataclass(frozen=True)
@@ -185,6 +186,7 @@ def ingest_sequence(
         frames = frames.checked()
     poses_all = None if files.pose_path is None else c3vd.read_poses(files.pose_path)
     ids = select_frames(files, frames, None if poses_all is None else len(poses_all))
+    writable_file(store_path, "frame store", example="frames.h5")
     sequence_id = sequence_id or files.root.name
     if tags is None:
         sheet = find_summary_sheet(files.root.parent)
