@@ -3,8 +3,9 @@
 
 Random colon-like scenes (Gaussians in front of the camera at 10-80 mm, sigma 0.2-1 mm,
 opacities sigmoid(-1..2.5), a pinhole with ~80 deg horizontal field of view) with N = 2k, 10k,
-50k Gaussians at 168x135 and 337x270: always the PyTorch backend on the CPU; on a CUDA machine
-also both backends on the GPU and gsplat at 675x540 with 100k Gaussians.
+50k Gaussians at 168x135 and 337x270: on the CPU the PyTorch reference and the fused C++ kernel
+(backend cpp, when it builds), each cpp row with its time and peak memory relative to the torch
+row before it; on a CUDA machine also both GPU backends and gsplat at 675x540 with 100k Gaussians.
 
 Each configuration runs in a fresh subprocess so that its peak resident memory can be measured
 (peak RSS minus RSS before the first render). Time = best and median of --reps runs after one
@@ -14,6 +15,7 @@ than free cores, OpenMP's spin-waiting can slow every run many-fold (use --threa
 OMP_WAIT_POLICY=PASSIVE there).
 
     .venv/bin/python scripts/benchmark_render.py [--reps 5] [--device cpu|cuda|all]
+        [--cases 10000x168x135,50000x337x270]
 """
 
 from __future__ import annotations
@@ -118,6 +120,8 @@ def main() -> None:
     ap.add_argument("--device", choices=["cpu", "cuda", "all"], default="all")
     ap.add_argument("--anisotropic", action="store_true", help="3 scales + rotation per Gaussian")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    ap.add_argument("--cases", default=None,
+                    help="comma list of NxWxH for the CPU/GPU cases (default: all six)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.one:
@@ -126,15 +130,21 @@ def main() -> None:
 
     import torch
 
+    from endomd_batch.splat.raster_cpp import load_kernel
+
+    cases = CPU_CASES if not a.cases else [tuple(int(v) for v in c.split("x"))
+                                           for c in a.cases.split(",")]
     runs = []
     if a.device in ("cpu", "all"):
-        runs += [dict(n=n, width=w, height=h, device="cpu", backend="torch") for n, w, h in CPU_CASES]
+        cpu_backends = ["torch"] + (["cpp"] if load_kernel() is not None else [])
+        runs += [dict(n=n, width=w, height=h, device="cpu", backend=b)
+                 for n, w, h in cases for b in cpu_backends]
     if a.device in ("cuda", "all") and torch.cuda.is_available():
         import importlib.util
 
         backends = ["torch"] + (["gsplat"] if importlib.util.find_spec("gsplat") else [])
         for b in backends:
-            runs += [dict(n=n, width=w, height=h, device="cuda", backend=b) for n, w, h in CPU_CASES]
+            runs += [dict(n=n, width=w, height=h, device="cuda", backend=b) for n, w, h in cases]
         if "gsplat" in backends:
             runs += [dict(n=n, width=w, height=h, device="cuda", backend="gsplat")
                      for n, w, h in GPU_EXTRA]
@@ -147,9 +157,10 @@ def main() -> None:
           f"reps={a.reps}, CPU threads={a.threads or torch.get_num_threads()}, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}")
     header = ("| device | backend | N | image | fwd+bwd best (ms) | median (ms) | fwd no-grad (ms) "
-              "| peak mem (MB) | mean alpha | issue bar (ms) |")
+              "| peak mem (MB) | mean alpha | issue bar (ms) | time vs torch | peak vs torch |")
     print(header)
     print("|---" * (header.count("|") - 1) + "|")
+    base = {}
     for run in runs:
         res = _child({**run, "reps": a.reps, "isotropic": iso, "threads": a.threads})
         if "error" in res:
@@ -158,10 +169,17 @@ def main() -> None:
             continue
         bar = BAR_S.get((run["n"], run["width"], run["height"])) if run["device"] == "cpu" else None
         dev = res.get("device_name", "cpu")
+        key = (run["device"], run["n"], run["width"], run["height"])
+        rel_t = rel_m = ""
+        if res["backend"] == "torch":
+            base[key] = res
+        elif key in base:
+            rel_t = f"{res['best_s'] / base[key]['best_s']:.2f}×"
+            rel_m = f"{res['peak_mb'] / max(base[key]['peak_mb'], 1e-9):.2f}×"
         print(f"| {dev} | {res['backend']} | {res['n']} | {res['width']}x{res['height']} "
-              f"| {1e3 * res['best_s']:.0f} | {1e3 * res['median_s']:.0f} "
-              f"| {1e3 * res['fwd_nograd_s']:.0f} | {res['peak_mb']:.0f} | {res['alpha_mean']:.2f} "
-              f"| {'' if bar is None else f'{1e3 * bar:.0f}'} |", flush=True)
+              f"| {1e3 * res['best_s']:.1f} | {1e3 * res['median_s']:.1f} "
+              f"| {1e3 * res['fwd_nograd_s']:.1f} | {res['peak_mb']:.0f} | {res['alpha_mean']:.2f} "
+              f"| {'' if bar is None else f'{1e3 * bar:.0f}'} | {rel_t} | {rel_m} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,24 @@ SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
 EXT_NAME = "endomd_raster_cpu"
 
 
+def cflags() -> list[str]:
+    """-O3; -fno-trapping-math lets the compiler vectorise the branch-free per-pixel loops (no
+    result changes: nothing reads floating-point exception flags); AVX2+FMA when the building
+    CPU has them (the build is per machine; ENDOMD_KERNEL_PORTABLE=1 builds baseline x86-64 for
+    a .venv shared by machines of different CPU generations)."""
+    flags = ["-O3", "-fno-trapping-math"]
+    if os.environ.get("ENDOMD_KERNEL_PORTABLE") == "1":
+        return flags
+    try:
+        cpu = Path("/proc/cpuinfo").read_text().split("\n")
+    except OSError:
+        return flags
+    have = set(next((ln.split(":", 1)[1].split() for ln in cpu if ln.startswith("flags")), []))
+    if {"avx2", "fma"} <= have:
+        flags += ["-mavx2", "-mfma"]
+    return flags
+
+
 
 def kernel_dir() -> Path:
     """Where the extension is built: $ENDOMD_KERNEL_DIR, else <sys.prefix>/torch_extensions
@@ -60,7 +78,7 @@ def build_kernel(verbose: bool = False):
     if shutil.which("ninja") is None and shutil.which("ninja", path=bindir):
         os.environ["PATH"] = bindir + os.pathsep + path
     try:
-        return cpp_extension.load(name=EXT_NAME, sources=[str(SOURCE)], extra_cflags=["-O3"],
+        return cpp_extension.load(name=EXT_NAME, sources=[str(SOURCE)], extra_cflags=cflags(),
                                   build_directory=str(d), verbose=verbose)
     finally:
         os.environ["PATH"] = path
@@ -119,9 +137,10 @@ class _FusedComposite(torch.autograd.Function):
     """(means2d, conics, log-opacities, colours, depths) -> (H, W, 5) [rgb, z, 1]-weighted sums."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, logo, colors, depths, level, ext, layout, camera, consts):
+    def forward(ctx, means2d, conics, logo, colors, depths, level, extent, ext, layout, camera,
+                consts):
         tensors = (means2d.detach(), conics.detach(), logo.detach(), colors.detach(),
-                   depths.detach(), level)
+                   depths.detach(), level, extent)
         ctx.save_for_backward(*tensors)
         ctx.ext, ctx.layout, ctx.camera, ctx.consts = ext, layout, camera, consts
         return _blend_forward(ext, tensors, layout, camera, consts)
@@ -131,7 +150,7 @@ class _FusedComposite(torch.autograd.Function):
     def backward(ctx, grad_out):
         g = _blend_backward(ctx.ext, grad_out.contiguous(), ctx.saved_tensors, ctx.layout,
                             ctx.camera, ctx.consts)
-        return (*g, None, None, None, None, None)
+        return (*g, None, None, None, None, None, None)
 
 
 def rasterize_cpp(proj: Projected, camera: Camera, settings: RenderSettings, ext=None
@@ -149,5 +168,6 @@ def rasterize_cpp(proj: Projected, camera: Camera, settings: RenderSettings, ext
     layout = _bin(ext, proj, camera, settings.tile_size_px)
     consts = (float(settings.alpha_max), float(settings.transmittance_min))
     img = _FusedComposite.apply(proj.means2d, proj.conics, proj.log_opacities, proj.colors,
-                                proj.depths, proj.level.detach(), ext, layout, camera, consts)
+                                proj.depths, proj.level.detach(), proj.extent_px.detach(), ext,
+                                layout, camera, consts)
     return img[..., :3], img[..., 3], img[..., 4]

@@ -20,7 +20,10 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <numeric>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -75,31 +78,48 @@ std::vector<at::Tensor> bin_impl(const at::Tensor& means2d, const at::Tensor& co
   std::stable_sort(order.begin(), order.end(), [z](int64_t i, int64_t j) { return z[i] < z[j]; });
 
   // (tile, Gaussian) pairs in depth order; a pair is dropped when the cut ellipse misses every
-  // pixel centre of the tile (exact: it could not contribute there).
-  std::vector<int64_t> p_tile, p_gauss;
-  p_tile.reserve(4 * M);
-  p_gauss.reserve(4 * M);
+  // pixel centre of the tile (exact: it could not contribute there). The tests run in parallel
+  // over blocks of depth ranks; the blocks are concatenated in rank order (deterministic).
   const T tsf = T(ts);
-  for (int64_t r = 0; r < M; ++r) {
-    const int64_t g = order[r];
-    const T mx = m2[2 * g], my = m2[2 * g + 1];
-    const T a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2];
-    const T rb_c = -b / c, rb_a = -b / a, lv = lev[g];
-    const T hx = ext[2 * g], hy = ext[2 * g + 1];
-    auto clampf = [](T v, T lo, T hi) { return std::min(std::max(v, lo), hi); };
-    const int64_t tx0 = (int64_t)std::floor(clampf(mx - hx, T(0), T(W - 1)) / tsf);
-    const int64_t tx1 = (int64_t)std::floor(clampf(mx + hx, T(0), T(W - 1)) / tsf);
-    const int64_t ty0 = (int64_t)std::floor(clampf(my - hy, T(0), T(H - 1)) / tsf);
-    const int64_t ty1 = (int64_t)std::floor(clampf(my + hy, T(0), T(H - 1)) / tsf);
-    for (int64_t ty = ty0; ty <= ty1; ++ty) {
-      const T y0 = T(ty * ts) - my, y1 = T(std::min(ty * ts + ts - 1, H - 1)) - my;
-      for (int64_t tx = tx0; tx <= tx1; ++tx) {
-        const T x0 = T(tx * ts) - mx, x1 = T(std::min(tx * ts + ts - 1, W - 1)) - mx;
-        if (rect_hit(x0, x1, y0, y1, a, b, c, rb_c, rb_a, lv)) {
-          p_tile.push_back(ty * n_tx + tx);
-          p_gauss.push_back(g);
+  const int64_t block = 2048, n_blocks = (M + block - 1) / block;
+  std::vector<std::vector<int64_t>> b_tile(n_blocks), b_gauss(n_blocks);
+  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t bi = b0; bi < b1; ++bi) {
+      std::vector<int64_t>& pt = b_tile[bi];
+      std::vector<int64_t>& pgv = b_gauss[bi];
+      for (int64_t r = bi * block; r < std::min(M, (bi + 1) * block); ++r) {
+        const int64_t g = order[r];
+        const T mx = m2[2 * g], my = m2[2 * g + 1];
+        const T a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2];
+        const T rb_c = -b / c, rb_a = -b / a, lv = lev[g];
+        const T hx = ext[2 * g], hy = ext[2 * g + 1];
+        auto clampf = [](T v, T lo, T hi) { return std::min(std::max(v, lo), hi); };
+        const int64_t tx0 = (int64_t)std::floor(clampf(mx - hx, T(0), T(W - 1)) / tsf);
+        const int64_t tx1 = (int64_t)std::floor(clampf(mx + hx, T(0), T(W - 1)) / tsf);
+        const int64_t ty0 = (int64_t)std::floor(clampf(my - hy, T(0), T(H - 1)) / tsf);
+        const int64_t ty1 = (int64_t)std::floor(clampf(my + hy, T(0), T(H - 1)) / tsf);
+        for (int64_t ty = ty0; ty <= ty1; ++ty) {
+          const T y0 = T(ty * ts) - my, y1 = T(std::min(ty * ts + ts - 1, H - 1)) - my;
+          for (int64_t tx = tx0; tx <= tx1; ++tx) {
+            const T x0 = T(tx * ts) - mx, x1 = T(std::min(tx * ts + ts - 1, W - 1)) - mx;
+            if (rect_hit(x0, x1, y0, y1, a, b, c, rb_c, rb_a, lv)) {
+              pt.push_back(ty * n_tx + tx);
+              pgv.push_back(g);
+            }
+          }
         }
       }
+    }
+  });
+  std::vector<int64_t> p_tile, p_gauss;
+  {
+    size_t n = 0;
+    for (const auto& v : b_tile) n += v.size();
+    p_tile.reserve(n);
+    p_gauss.reserve(n);
+    for (int64_t bi = 0; bi < n_blocks; ++bi) {
+      p_tile.insert(p_tile.end(), b_tile[bi].begin(), b_tile[bi].end());
+      p_gauss.insert(p_gauss.end(), b_gauss[bi].begin(), b_gauss[bi].end());
     }
   }
   const int64_t n_pairs = (int64_t)p_tile.size();
@@ -129,145 +149,314 @@ std::vector<at::Tensor> bin_impl(const at::Tensor& means2d, const at::Tensor& co
   return {tile_off, pair_gauss, gauss_off, gauss_pair};
 }
 
-// One tile's Gaussians, gathered contiguously: mx, my, a, b, c, log_o, level, r, g, b, z.
-constexpr int kG = 11;
+// exp for the blending loops: branch-free so the per-pixel loops vectorise. float: Cody-Waite
+// range reduction and a degree-6 polynomial (within 2 ulp of std::exp on [-87, 88]; inputs are
+// clamped there, which only affects alphas < 1e-37); double: std::exp.
+template <typename T>
+inline T blend_exp(T x) { return std::exp(x); }
+
+template <>
+inline float blend_exp<float>(float x) {
+  x = std::min(std::max(x, -87.0f), 88.0f);
+  const float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  // round to nearest
+  const float r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return p * scale;
+}
+
+#define ENDOMD_INLINE inline __attribute__((always_inline))
+
+// One Gaussian of a tile's list: mx, my, a, b, c, log_o, level, r, g, b, z, and the tile rows
+// [r0, r1] its cut ellipse can reach (its bounding box, padded against rounding: rows outside
+// it cannot count; the per-pixel test decides inside).
+template <typename T>
+struct GaussRec {
+  T mx, my, a, b, c, lo, lev, cr, cg, cb, z;
+  int32_t r0, r1;
+};
 
 template <typename T>
 void gather_tile(int64_t s, int64_t e, const int64_t* pg, const T* m2, const T* con, const T* lo,
-                 const T* lev, const T* col, const T* z, std::vector<T>& buf) {
-  buf.resize((size_t)(e - s) * kG);
+                 const T* lev, const T* col, const T* z, const T* ext, int64_t y0, int64_t rows,
+                 std::vector<GaussRec<T>>& buf) {
+  buf.resize((size_t)(e - s));
   for (int64_t k = 0; k < e - s; ++k) {
     const int64_t g = pg[s + k];
-    T* d = buf.data() + k * kG;
-    d[0] = m2[2 * g]; d[1] = m2[2 * g + 1];
-    d[2] = con[3 * g]; d[3] = con[3 * g + 1]; d[4] = con[3 * g + 2];
-    d[5] = lo[g]; d[6] = lev[g];
-    d[7] = col[3 * g]; d[8] = col[3 * g + 1]; d[9] = col[3 * g + 2];
-    d[10] = z[g];
+    const double my = m2[2 * g + 1], hy = double(ext[2 * g + 1]) * (1.0 + 1e-3) + 1e-3;
+    const double lo_r = std::ceil(my - hy) - double(y0), hi_r = std::floor(my + hy) - double(y0);
+    const int32_t r0 = (int32_t)std::max(0.0, std::min(lo_r, double(rows)));
+    const int32_t r1 = (int32_t)std::min(double(rows - 1), std::max(hi_r, -1.0));
+    buf[k] = {m2[2 * g], m2[2 * g + 1], con[3 * g], con[3 * g + 1], con[3 * g + 2], lo[g], lev[g],
+              col[3 * g], col[3 * g + 1], col[3 * g + 2], z[g], r0, r1};
   }
 }
 
-template <typename T>
-at::Tensor forward_impl(const at::Tensor& means2d, const at::Tensor& conics, const at::Tensor& logo,
-                        const at::Tensor& colors, const at::Tensor& depths, const at::Tensor& level,
-                        const at::Tensor& tile_off, const at::Tensor& pair_gauss, int64_t W,
-                        int64_t H, int64_t ts, double amax_d, double tmin_d) {
-  const int64_t n_tx = (W + ts - 1) / ts, n_ty = (H + ts - 1) / ts;
-  at::Tensor out = at::zeros({H, W, 5}, means2d.options());
-  T* o = out.data_ptr<T>();
-  const T *m2 = means2d.data_ptr<T>(), *con = conics.data_ptr<T>(), *lo = logo.data_ptr<T>();
-  const T *col = colors.data_ptr<T>(), *z = depths.data_ptr<T>(), *lev = level.data_ptr<T>();
-  const int64_t* to = tile_off.data_ptr<int64_t>();
-  const int64_t* pg = pair_gauss.data_ptr<int64_t>();
-  const T amax = T(amax_d), tmin = T(tmin_d);
-  parallel_items(n_tx * n_ty, [&](int64_t t) {
-    const int64_t s = to[t], e = to[t + 1];
-    if (s == e) return;
-    std::vector<T> buf;
-    gather_tile(s, e, pg, m2, con, lo, lev, col, z, buf);
-    const int64_t K = e - s;
-    const int64_t x0 = (t % n_tx) * ts, y0 = (t / n_tx) * ts;
-    for (int64_t py = y0; py < std::min(y0 + ts, H); ++py) {
-      for (int64_t px = x0; px < std::min(x0 + ts, W); ++px) {
-        T Tr = 1, acc[5] = {0, 0, 0, 0, 0};
-        for (int64_t k = 0; k < K; ++k) {
-          const T* d = buf.data() + k * kG;
-          const T dx = T(px) - d[0], dy = T(py) - d[1];
-          const T q = d[2] * dx * dx + T(2) * d[3] * dx * dy + d[4] * dy * dy;
-          if (!(q < d[6])) continue;
-          const T al = std::min(std::exp(d[5] - T(0.5) * q), amax);
-          const T Tn = Tr * (T(1) - al);
-          if (Tn <= tmin) break;
-          const T w = al * Tr;
-          acc[0] += w * d[7]; acc[1] += w * d[8]; acc[2] += w * d[9];
-          acc[3] += w * d[10]; acc[4] += w;
-          Tr = Tn;
-        }
-        T* op = o + (py * W + px) * 5;
-        for (int j = 0; j < 5; ++j) op[j] = acc[j];
+// A tile: TS > 0 is its side at compile time (the default 8: fixed-length, vectorised rows),
+// TS = 0 a run-time side. Lanes: row-major pixels; T = 0 marks a terminated pixel (or one
+// outside the image): it never counts again.
+template <typename T, int TS>
+struct Tile {
+  int64_t ts, P, x0, y0, rows, cols;  // rows/cols inside the image
+  Tile(int64_t t, int64_t n_tx, int64_t ts_rt, int64_t W, int64_t H)
+      : ts(TS > 0 ? TS : ts_rt), P(ts * ts), x0((t % n_tx) * ts), y0((t / n_tx) * ts),
+        rows(std::min(ts, H - y0)), cols(std::min(ts, W - x0)) {}
+};
+
+// One row of lanes, Gaussian d: alpha (0 where it does not count) and the compositing step,
+// w = alpha T unless the lane stops here (T (1 - alpha) <= tmin: w = 0, T = 0 from now on).
+// Returns whether a lane of the row is still running.
+template <typename T, int TS>
+ENDOMD_INLINE bool blend_row(const GaussRec<T>& d, int64_t n, T x0, T py, T* __restrict tr,
+                             T* __restrict al_out, T* __restrict w_out, T amax, T tmin) {
+  const int64_t len = TS > 0 ? TS : n;
+  int any = 0;
+  const T dy = py - d.my;
+  for (int l = 0; l < (int)len; ++l) {
+    const T dx = (x0 + T(l)) - d.mx;
+    const T q = d.a * dx * dx + T(2) * d.b * dx * dy + d.c * dy * dy;
+    const T e = blend_exp(d.lo - T(0.5) * q);
+    const T al = q < d.lev ? std::min(e, amax) : T(0);
+    const T Ti = tr[l];
+    const T tn = Ti * (T(1) - al);
+    const bool stop = tn <= tmin;
+    al_out[l] = stop ? T(0) : al;
+    w_out[l] = stop ? T(0) : al * Ti;
+    tr[l] = stop ? T(0) : tn;
+    any |= tr[l] > T(0);
+  }
+  return any != 0;
+}
+
+template <typename T, int TS>
+ENDOMD_INLINE void tile_forward_body(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K,
+                                     T* __restrict out, int64_t W, T amax, T tmin) {
+  const int64_t ts = tl.ts, P = tl.P;
+  std::vector<T> tr(P, T(0)), acc(5 * P, T(0)), al(ts), w(ts);
+  std::vector<char> alive(ts, 0);
+  for (int64_t r = 0; r < tl.rows; ++r) {
+    for (int64_t c = 0; c < tl.cols; ++c) tr[r * ts + c] = T(1);
+    alive[r] = 1;
+  }
+  int64_t n_alive = tl.rows;
+  for (int64_t k = 0; k < K && n_alive > 0; ++k) {
+    const GaussRec<T>& d = buf[k];
+    for (int64_t r = d.r0; r <= d.r1; ++r) {
+      if (!alive[r]) continue;
+      T* trr = tr.data() + r * ts;
+      const bool run = blend_row<T, TS>(d, ts, T(tl.x0), T(tl.y0 + r), trr, al.data(), w.data(),
+                                        amax, tmin);
+      T* a = acc.data() + r * ts;
+      const int64_t len = TS > 0 ? TS : ts;
+      for (int l = 0; l < (int)len; ++l) {
+        a[l] += w[l] * d.cr; a[P + l] += w[l] * d.cg; a[2 * P + l] += w[l] * d.cb;
+        a[3 * P + l] += w[l] * d.z; a[4 * P + l] += w[l];
+      }
+      if (!run) {
+        alive[r] = 0;
+        --n_alive;
       }
     }
-  });
-  return out;
+  }
+  for (int64_t r = 0; r < tl.rows; ++r)
+    for (int64_t c = 0; c < tl.cols; ++c) {
+      T* op = out + ((tl.y0 + r) * W + tl.x0 + c) * 5;
+      for (int j = 0; j < 5; ++j) op[j] = acc[j * P + r * ts + c];
+    }
 }
 
 // Per-pair gradient row: d/d [mx, my, a, b, c, log_o, r, g, b, z].
 constexpr int kR = 10;
 
-template <typename T>
-std::vector<at::Tensor> backward_impl(
-    const at::Tensor& grad_out, const at::Tensor& means2d, const at::Tensor& conics,
-    const at::Tensor& logo, const at::Tensor& colors, const at::Tensor& depths,
-    const at::Tensor& level, const at::Tensor& tile_off, const at::Tensor& pair_gauss,
-    const at::Tensor& gauss_off, const at::Tensor& gauss_pair, int64_t W, int64_t H, int64_t ts,
-    double amax_d, double tmin_d) {
+// One row of the reverse sweep for Gaussian d: per lane, dL/dalpha from the suffix sum S
+// (updated in place) and the lane's terms of the pair's 10 gradient entries, into tq (10 x len).
+template <typename T, int TS>
+__attribute__((noinline)) void bwd_row(const GaussRec<T>& d, int64_t len_rt,
+                                       const T* __restrict al, const T* __restrict Ti,
+                                       const T* __restrict g0, int64_t P, T* __restrict Sp,
+                                       T* __restrict tq, T x0, T dy, T amax) {
+  const int len = TS > 0 ? TS : (int)len_rt;
+  const T* __restrict g1 = g0 + P;
+  const T* __restrict g2 = g1 + P;
+  const T* __restrict g3 = g2 + P;
+  const T* __restrict g4 = g3 + P;
+  const T mx = d.mx, a2 = d.a, b2 = d.b, c2 = d.c, cr = d.cr, cg = d.cg, cb = d.cb, z = d.z;
+  for (int l = 0; l < len; ++l) {
+    const T a = al[l], ti = Ti[l];
+    const T wl = a * ti;
+    const T v = cr * g0[l] + cg * g1[l] + cb * g2[l] + z * g3[l] + g4[l];
+    const T dLda = ti * v - Sp[l] / (T(1) - a);
+    Sp[l] += wl * v;
+    // dL/d(exponent) = dL/dalpha * alpha where alpha was not clamped (0 where a = 0)
+    const T G = a < amax ? dLda * a : T(0);
+    const T dx = (x0 + T(l)) - mx;
+    tq[0 * len + l] = G * (a2 * dx + b2 * dy);
+    tq[1 * len + l] = G * (b2 * dx + c2 * dy);
+    tq[2 * len + l] = T(-0.5) * G * dx * dx;
+    tq[3 * len + l] = -G * dx * dy;
+    tq[4 * len + l] = T(-0.5) * G * dy * dy;
+    tq[5 * len + l] = G;
+    tq[6 * len + l] = wl * g0[l];
+    tq[7 * len + l] = wl * g1[l];
+    tq[8 * len + l] = wl * g2[l];
+    tq[9 * len + l] = wl * g3[l];
+  }
+}
+
+template <typename T, int TS>
+ENDOMD_INLINE void tile_backward_body(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K,
+                                      const T* __restrict go, T* __restrict rows_out, int64_t W,
+                                      T amax, T tmin) {
+  const int64_t ts = tl.ts, P = tl.P;
+  const int64_t len = TS > 0 ? TS : ts;
+  // forward again, keeping alpha and T before each (Gaussian, processed row) lane
+  std::vector<T> tr(P, T(0)), w(ts), als((size_t)K * P), tis((size_t)K * P);
+  std::vector<uint64_t> done_rows(K, 0);  // per Gaussian: the rows processed (bit r)
+  std::vector<char> alive(ts, 0);
+  for (int64_t r = 0; r < tl.rows; ++r) {
+    for (int64_t c = 0; c < tl.cols; ++c) tr[r * ts + c] = T(1);
+    alive[r] = 1;
+  }
+  int64_t n_alive = tl.rows, k_end = 0;
+  for (int64_t k = 0; k < K && n_alive > 0; ++k, k_end = k) {
+    const GaussRec<T>& d = buf[k];
+    for (int64_t r = d.r0; r <= d.r1; ++r) {
+      if (!alive[r]) continue;
+      T* trr = tr.data() + r * ts;
+      std::copy(trr, trr + ts, tis.data() + k * P + r * ts);
+      const bool run = blend_row<T, TS>(d, ts, T(tl.x0), T(tl.y0 + r), trr,
+                                        als.data() + k * P + r * ts, w.data(), amax, tmin);
+      done_rows[k] |= uint64_t(1) << r;
+      if (!run) {
+        alive[r] = 0;
+        --n_alive;
+      }
+    }
+  }
+  std::vector<T> g((size_t)5 * P, T(0)), S(P, T(0)), tp((size_t)kR * ts);
+  for (int64_t r = 0; r < tl.rows; ++r)
+    for (int64_t c = 0; c < tl.cols; ++c) {
+      const T* gp = go + ((tl.y0 + r) * W + tl.x0 + c) * 5;
+      for (int j = 0; j < 5; ++j) g[j * P + r * ts + c] = gp[j];
+    }
+  for (int64_t k = k_end - 1; k >= 0; --k) {
+    const GaussRec<T>& d = buf[k];
+    T part[kR][8] = {};
+    for (int64_t r = 0; r < ts; ++r) {
+      if (!((done_rows[k] >> r) & 1)) continue;
+      const int64_t o = r * ts;
+      bwd_row<T, TS>(d, len, als.data() + k * P + o, tis.data() + k * P + o, g.data() + o, P,
+                     S.data() + o, tp.data(), T(tl.x0), T(tl.y0 + r) - d.my, amax);
+      // fixed-order partial sums (lane mod 8): vectorisable, and the same on every run
+      for (int j = 0; j < kR; ++j)
+        for (int l = 0; l < (int)len; ++l) part[j][l & 7] += tp[j * ts + l];
+    }
+    T* rr = rows_out + k * kR;  // this tile's own row for the pair
+    for (int j = 0; j < kR; ++j) {
+      const T* q = part[j];
+      rr[j] = ((q[0] + q[4]) + (q[2] + q[6])) + ((q[1] + q[5]) + (q[3] + q[7]));
+    }
+  }
+}
+
+template <typename T, int TS>
+void tile_forward(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K, T* out, int64_t W,
+                  T amax, T tmin) {
+  tile_forward_body<T, TS>(tl, buf, K, out, W, amax, tmin);
+}
+template <typename T, int TS>
+void tile_backward(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K, const T* go,
+                   T* rows, int64_t W, T amax, T tmin) {
+  tile_backward_body<T, TS>(tl, buf, K, go, rows, W, amax, tmin);
+}
+
+template <typename T, int TS>
+void forward_tiles(const at::Tensor& means2d, const at::Tensor& conics, const at::Tensor& logo,
+                   const at::Tensor& colors, const at::Tensor& depths, const at::Tensor& level,
+                   const at::Tensor& extent, const at::Tensor& tile_off,
+                   const at::Tensor& pair_gauss, int64_t W, int64_t H, int64_t ts, T amax, T tmin,
+                   at::Tensor& out) {
   const int64_t n_tx = (W + ts - 1) / ts, n_ty = (H + ts - 1) / ts;
-  const int64_t M = depths.size(0), n_pairs = pair_gauss.size(0);
+  T* o = out.data_ptr<T>();
   const T *m2 = means2d.data_ptr<T>(), *con = conics.data_ptr<T>(), *lo = logo.data_ptr<T>();
   const T *col = colors.data_ptr<T>(), *z = depths.data_ptr<T>(), *lev = level.data_ptr<T>();
-  const T* go = grad_out.data_ptr<T>();
+  const T* ext = extent.data_ptr<T>();
   const int64_t* to = tile_off.data_ptr<int64_t>();
   const int64_t* pg = pair_gauss.data_ptr<int64_t>();
-  const T amax = T(amax_d), tmin = T(tmin_d);
-  at::Tensor rows = at::zeros({n_pairs, kR}, means2d.options());
+  parallel_items(n_tx * n_ty, [&](int64_t t) {
+    const int64_t s = to[t], e = to[t + 1];
+    if (s == e) return;
+    Tile<T, TS> tl(t, n_tx, ts, W, H);
+    std::vector<GaussRec<T>> buf;
+    gather_tile(s, e, pg, m2, con, lo, lev, col, z, ext, tl.y0, tl.rows, buf);
+    tile_forward<T, TS>(tl, buf.data(), e - s, o, W, amax, tmin);
+  });
+}
+
+template <typename T>
+at::Tensor forward_impl(const at::Tensor& means2d, const at::Tensor& conics, const at::Tensor& logo,
+                        const at::Tensor& colors, const at::Tensor& depths, const at::Tensor& level,
+                        const at::Tensor& extent, const at::Tensor& tile_off,
+                        const at::Tensor& pair_gauss, int64_t W, int64_t H, int64_t ts,
+                        double amax, double tmin) {
+  at::Tensor out = at::zeros({H, W, 5}, means2d.options());
+  if (ts == 8)
+    forward_tiles<T, 8>(means2d, conics, logo, colors, depths, level, extent, tile_off,
+                        pair_gauss, W, H, ts, T(amax), T(tmin), out);
+  else
+    forward_tiles<T, 0>(means2d, conics, logo, colors, depths, level, extent, tile_off,
+                        pair_gauss, W, H, ts, T(amax), T(tmin), out);
+  return out;
+}
+
+template <typename T, int TS>
+void backward_tiles(const at::Tensor& grad_out, const at::Tensor& means2d,
+                    const at::Tensor& conics, const at::Tensor& logo, const at::Tensor& colors,
+                    const at::Tensor& depths, const at::Tensor& level, const at::Tensor& extent,
+                    const at::Tensor& tile_off, const at::Tensor& pair_gauss, int64_t W,
+                    int64_t H, int64_t ts, T amax, T tmin, at::Tensor& rows) {
+  const int64_t n_tx = (W + ts - 1) / ts, n_ty = (H + ts - 1) / ts;
+  const T *m2 = means2d.data_ptr<T>(), *con = conics.data_ptr<T>(), *lo = logo.data_ptr<T>();
+  const T *col = colors.data_ptr<T>(), *z = depths.data_ptr<T>(), *lev = level.data_ptr<T>();
+  const T *ext = extent.data_ptr<T>(), *go = grad_out.data_ptr<T>();
+  const int64_t* to = tile_off.data_ptr<int64_t>();
+  const int64_t* pg = pair_gauss.data_ptr<int64_t>();
   T* rw = rows.data_ptr<T>();
   parallel_items(n_tx * n_ty, [&](int64_t t) {
     const int64_t s = to[t], e = to[t + 1];
     if (s == e) return;
-    std::vector<T> buf;
-    gather_tile(s, e, pg, m2, con, lo, lev, col, z, buf);
-    const int64_t K = e - s;
-    T* tr = rw + s * kR;  // this tile's own rows
-    std::vector<int64_t> ks;
-    std::vector<T> st;  // per contributor: alpha_raw, alpha, T
-    ks.reserve(K);
-    st.reserve(3 * K);
-    const int64_t x0 = (t % n_tx) * ts, y0 = (t / n_tx) * ts;
-    for (int64_t py = y0; py < std::min(y0 + ts, H); ++py) {
-      for (int64_t px = x0; px < std::min(x0 + ts, W); ++px) {
-        const T* g = go + (py * W + px) * 5;
-        if (g[0] == 0 && g[1] == 0 && g[2] == 0 && g[3] == 0 && g[4] == 0) continue;
-        ks.clear();
-        st.clear();
-        T Tr = 1;
-        for (int64_t k = 0; k < K; ++k) {
-          const T* d = buf.data() + k * kG;
-          const T dx = T(px) - d[0], dy = T(py) - d[1];
-          const T q = d[2] * dx * dx + T(2) * d[3] * dx * dy + d[4] * dy * dy;
-          if (!(q < d[6])) continue;
-          const T ar = std::exp(d[5] - T(0.5) * q);
-          const T al = std::min(ar, amax);
-          const T Tn = Tr * (T(1) - al);
-          if (Tn <= tmin) break;
-          ks.push_back(k);
-          st.push_back(ar); st.push_back(al); st.push_back(Tr);
-          Tr = Tn;
-        }
-        T S = 0;
-        for (int64_t j = (int64_t)ks.size() - 1; j >= 0; --j) {
-          const int64_t k = ks[j];
-          const T* d = buf.data() + k * kG;
-          const T ar = st[3 * j], al = st[3 * j + 1], Ti = st[3 * j + 2];
-          const T w = al * Ti;
-          const T v = d[7] * g[0] + d[8] * g[1] + d[9] * g[2] + d[10] * g[3] + g[4];
-          const T dLda = Ti * v - S / (T(1) - al);
-          S += w * v;
-          T* r = tr + k * kR;
-          r[6] += w * g[0]; r[7] += w * g[1]; r[8] += w * g[2]; r[9] += w * g[3];
-          if (ar < amax) {
-            const T G = dLda * ar;  // dL/d(exponent)
-            const T dx = T(px) - d[0], dy = T(py) - d[1];
-            r[0] += G * (d[2] * dx + d[3] * dy);
-            r[1] += G * (d[3] * dx + d[4] * dy);
-            r[2] -= T(0.5) * G * dx * dx;
-            r[3] -= G * dx * dy;
-            r[4] -= T(0.5) * G * dy * dy;
-            r[5] += G;
-          }
-        }
-      }
-    }
+    Tile<T, TS> tl(t, n_tx, ts, W, H);
+    std::vector<GaussRec<T>> buf;
+    gather_tile(s, e, pg, m2, con, lo, lev, col, z, ext, tl.y0, tl.rows, buf);
+    tile_backward<T, TS>(tl, buf.data(), e - s, go, rw + s * kR, W, amax, tmin);
   });
+}
+
+template <typename T>
+std::vector<at::Tensor> backward_impl(
+    const at::Tensor& grad_out, const at::Tensor& means2d, const at::Tensor& conics,
+    const at::Tensor& logo, const at::Tensor& colors, const at::Tensor& depths,
+    const at::Tensor& level, const at::Tensor& extent, const at::Tensor& tile_off,
+    const at::Tensor& pair_gauss, const at::Tensor& gauss_off, const at::Tensor& gauss_pair,
+    int64_t W, int64_t H, int64_t ts, double amax, double tmin) {
+  TORCH_CHECK(ts <= 64, "tile side must be at most 64");
+  const int64_t M = depths.size(0), n_pairs = pair_gauss.size(0);
+  at::Tensor rows = at::zeros({n_pairs, kR}, means2d.options());
+  if (ts == 8)
+    backward_tiles<T, 8>(grad_out, means2d, conics, logo, colors, depths, level, extent, tile_off,
+                         pair_gauss, W, H, ts, T(amax), T(tmin), rows);
+  else
+    backward_tiles<T, 0>(grad_out, means2d, conics, logo, colors, depths, level, extent, tile_off,
+                         pair_gauss, W, H, ts, T(amax), T(tmin), rows);
+  const T* rw = rows.data_ptr<T>();
   // per Gaussian, its pairs' rows summed in increasing pair index
   at::Tensor gsum = at::zeros({M, kR}, means2d.options());
   T* gs = gsum.data_ptr<T>();
@@ -302,24 +491,26 @@ std::vector<at::Tensor> bin_tiles(at::Tensor means2d, at::Tensor conics, at::Ten
 }
 
 at::Tensor forward(at::Tensor means2d, at::Tensor conics, at::Tensor logo, at::Tensor colors,
-                   at::Tensor depths, at::Tensor level, at::Tensor tile_off, at::Tensor pair_gauss,
-                   int64_t W, int64_t H, int64_t ts, double amax, double tmin) {
+                   at::Tensor depths, at::Tensor level, at::Tensor extent, at::Tensor tile_off,
+                   at::Tensor pair_gauss, int64_t W, int64_t H, int64_t ts, double amax,
+                   double tmin) {
   check_inputs(means2d, conics, level);
   at::Tensor r;
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "endomd_raster_forward", [&] {
     r = forward_impl<scalar_t>(means2d.contiguous(), conics.contiguous(), logo.contiguous(),
                                colors.contiguous(), depths.contiguous(), level.contiguous(),
-                               tile_off.contiguous(), pair_gauss.contiguous(), W, H, ts, amax,
-                               tmin);
+                               extent.contiguous(), tile_off.contiguous(),
+                               pair_gauss.contiguous(), W, H, ts, amax, tmin);
   });
   return r;
 }
 
 std::vector<at::Tensor> backward(at::Tensor grad_out, at::Tensor means2d, at::Tensor conics,
                                  at::Tensor logo, at::Tensor colors, at::Tensor depths,
-                                 at::Tensor level, at::Tensor tile_off, at::Tensor pair_gauss,
-                                 at::Tensor gauss_off, at::Tensor gauss_pair, int64_t W, int64_t H,
-                                 int64_t ts, double amax, double tmin) {
+                                 at::Tensor level, at::Tensor extent, at::Tensor tile_off,
+                                 at::Tensor pair_gauss, at::Tensor gauss_off,
+                                 at::Tensor gauss_pair, int64_t W, int64_t H, int64_t ts,
+                                 double amax, double tmin) {
   check_inputs(means2d, conics, level);
   TORCH_CHECK(grad_out.dim() == 3 && grad_out.size(0) == H && grad_out.size(1) == W &&
               grad_out.size(2) == 5, "grad_out must be (H, W, 5)");
@@ -328,7 +519,7 @@ std::vector<at::Tensor> backward(at::Tensor grad_out, at::Tensor means2d, at::Te
     r = backward_impl<scalar_t>(
         grad_out.to(means2d.scalar_type()).contiguous(), means2d.contiguous(),
         conics.contiguous(), logo.contiguous(), colors.contiguous(), depths.contiguous(),
-        level.contiguous(), tile_off.contiguous(), pair_gauss.contiguous(),
+        level.contiguous(), extent.contiguous(), tile_off.contiguous(), pair_gauss.contiguous(),
         gauss_off.contiguous(), gauss_pair.contiguous(), W, H, ts, amax, tmin);
   });
   return r;
