@@ -290,6 +290,16 @@ def test_3d_view_draws_and_a_legend_click_toggles_a_layer(browser, cohort):
     time.sleep(1.0)
     shown = _screenshot(browser, left)
     assert np.abs(shown - before).mean() < np.abs(hidden - before).mean() / 3
+    # turning the left scene turns the right one with it (the page's camera link)
+    right_before = _screenshot(browser, right)
+    eye = browser.evaluate("""(async () => { const gd = document.getElementById('view3d');
+        await Plotly.relayout(gd, {'scene.camera': {eye: {x: 2.1, y: 0.2, z: 0.3},
+                                                    up: {x: 0, y: 0, z: 1}}});
+        await new Promise(r => setTimeout(r, 300));
+        return gd.layout.scene2.camera.eye; })()""")
+    assert eye == pytest.approx({"x": 2.1, "y": 0.2, "z": 0.3})
+    time.sleep(0.5)
+    assert np.abs(_screenshot(browser, right) - right_before).mean() > 3.0
     assert browser.errors() == []
 
 

@@ -184,7 +184,14 @@ def _figure_html(fig, div_id: str, post_script: str | None = None) -> str:
 
 
 def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
-    from endomd_batch.report.view3d import DIV_ID, LINK_CAMERAS_JS, scene_data, view_figure
+    from endomd_batch.report.view3d import (
+        CLUSTER_FIRST,
+        DIV_ID,
+        LINK_CAMERAS_JS,
+        MAX_TRIANGLES,
+        scene_data,
+        view_figure,
+    )
 
     data = scene_data(seq_dir, m)
     fig = view_figure(data, rows, K, size)
@@ -192,8 +199,10 @@ def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
     if data.mesh is None:
         notes.append("no readable mesh.ply (export did not run, failed or left a damaged file)")
     elif data.mesh_triangles_in > len(data.mesh[1]):
+        how = ("vertex clustering, then quadric decimation"
+               if data.mesh_triangles_in > CLUSTER_FIRST * MAX_TRIANGLES else "quadric decimation")
         notes.append(f"mesh decimated from {data.mesh_triangles_in} to {len(data.mesh[1])} "
-                     "triangles (open3d quadric decimation, vertex colours kept)")
+                     f"triangles (open3d {how}, vertex colours kept)")
     if data.points is None:
         notes.append("no static_gaussians.ply")
     elif data.points_in > len(data.points[0]):
