@@ -22,10 +22,9 @@ import numpy as np
 from endomd_batch.atomic import write_bytes_atomic, write_text_atomic
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.errors import InputError
-from endomd_batch.export.exr import CHANNEL, mask_name
+from endomd_batch.export.exr import CHANNEL, LENS_CHANNEL, mask_name, read_exr_channels
 from endomd_batch.export.transient import MASK_DIR
 
-LENS_CHANNEL = "lens"
 # colours that stand out on the red-pink mucosa: the transient mask as a green tint (outlined
 # where α^t ≥ the threshold), the lens evidence as a blue outline where the run exported it
 TINT_RGB = np.array([40.0, 255.0, 60.0])
@@ -35,21 +34,10 @@ LENS_RGB = (30, 80, 255)
 
 def read_mask_channels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """(H, W) float32 transient mask (`Y`) and, if the file has one, the `lens` channel."""
-    import OpenEXR
-
-    try:
-        with OpenEXR.File(str(path)) as f:
-            ch = f.channels()
-            if CHANNEL not in ch:
-                raise InputError(f"no '{CHANNEL}' channel (has {sorted(ch)})", path)
-            y = np.array(ch[CHANNEL].pixels, dtype=np.float32)
-            lens = (np.array(ch[LENS_CHANNEL].pixels, dtype=np.float32)
-                    if LENS_CHANNEL in ch else None)
-    except InputError:
-        raise
-    except Exception as exc:  # OpenEXR raises plain exceptions for unreadable files
-        raise InputError(f"not a readable EXR file ({exc})", path) from None
-    return y, lens
+    ch = read_exr_channels(path)
+    if CHANNEL not in ch:
+        raise InputError(f"no '{CHANNEL}' channel (has {sorted(ch)})", path)
+    return ch[CHANNEL], ch.get(LENS_CHANNEL)
 
 
 @dataclass
