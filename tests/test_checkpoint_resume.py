@@ -21,7 +21,7 @@ from endomd_batch.export.tum import read_tum
 from endomd_batch.splat.ply import read_ply
 
 pytestmark = pytest.mark.slow
-OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=torch",
+OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=auto",  # the default: cpp on CPU
              "densify.pixel_stride_px=2", "decomposition.transient_per_frame=60",
              "checkpoint.every_frames=4",
              # the camera's light: per-Gaussian normals travel through the checkpoints too
