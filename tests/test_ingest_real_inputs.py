@@ -114,7 +114,7 @@ def test_a_subsampled_folder_runs_end_to_end_with_original_indices(tmp_path):
     rows = (out / "frames.csv").read_text().splitlines()
     assert [int(r.split(",")[0]) for r in rows[1:]] == want
     exr = sorted(p.name for p in (out / "transient").glob("*.exr"))
-    assert exr and set(exr) <= {f"{i:04d}.exr" for i in want}
+    assert exr == [f"{i:04d}.exr" for i in want]  # one per processed frame, by original index
 
 
 # --- quiet decoders -----------------------------------------------------------------------
