@@ -69,16 +69,20 @@ def _h5_content(path: Path) -> dict:
     return out
 
 
-def assert_same_outputs(ref: Path, other: Path) -> None:
+def compared_files(root: Path) -> list[str]:
+    """The files of a sequence folder `assert_same_outputs` compares (relative paths)."""
+    # checkpoints hold the per-frame log with its timings: compared through the outputs
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*")
+                  if p.is_file() and p.name not in NOT_COMPARED and ".matches." not in p.name
+                  and "checkpoints" not in p.relative_to(root).parts)
+
+
+def assert_same_outputs(ref: Path, other: Path) -> int:
     """Byte-identical files, except: frames.csv, metrics.json and slam_run.json without their
     timings (and resume point), HDF5 by content (layout may depend on write order), and the SLAM
-    checkpoints (their per-frame log has timings; what they restore is in the outputs)."""
-    def files(root):
-        # checkpoints hold the per-frame log with its timings: compared through the outputs
-        return sorted(str(p.relative_to(root)) for p in root.rglob("*")
-                      if p.is_file() and p.name not in NOT_COMPARED and ".matches." not in p.name
-                      and "checkpoints" not in p.relative_to(root).parts)
-
+    checkpoints (their per-frame log has timings; what they restore is in the outputs).
+    Returns how many files were compared."""
+    files = compared_files
     assert files(ref) == files(other)
     for rel in files(ref):
         a, b = ref / rel, other / rel
@@ -103,3 +107,4 @@ def assert_same_outputs(ref: Path, other: Path) -> None:
                     assert ca[k] == cb[k], rel
         else:
             assert a.read_bytes() == b.read_bytes(), rel
+    return len(files(ref))

@@ -1,8 +1,11 @@
 """Reliability of `process` (slow: real worker processes, real SLAM runs on tiny sequences).
 
 - a missing and a corrupt sequence fail alone, with their reasons in the ledger and `status`;
-- workers SIGKILLed at random points: rerunning until done gives the reference's outputs, no
-  partial files, every job done;
+- workers SIGKILLed at random points and inside named windows (checkpoint write, mesh export,
+  ledger commit): rerunning until done gives the reference's outputs, no partial files, every
+  job ran once;
+- a disk that fills up during a checkpoint (tmpfs; skipped where mount is not permitted): one
+  error line, the previous checkpoint intact, a resume after freeing space gives the outputs;
 - two `process` commands at once never run a job twice;
 - an unwritable output root and a full disk give one-line errors.
 """
@@ -13,7 +16,6 @@ import os
 import random
 import resource
 import shutil
-import signal
 import sqlite3
 import subprocess
 import sys
@@ -22,6 +24,7 @@ from pathlib import Path
 
 import pytest
 from cohortfactory import assert_same_outputs, make_dataset, write_cohort
+from faultkit import FaultyCommand, check_cohort, disk_full_during_checkpoint
 
 pytestmark = pytest.mark.slow
 
@@ -90,83 +93,57 @@ def test_bad_sequences_fail_alone_with_their_reasons(cohort):
                for ln in status.stdout.splitlines())
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            try:
-                stat = (p / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(p.name))
-    return out
-
-
-def _running_jobs(root: Path) -> list[tuple[str, str, int]]:
-    try:
-        db = sqlite3.connect(f"file:{root / 'ledger.sqlite'}?mode=ro", uri=True, timeout=5)
-        try:
-            return db.execute("SELECT seq_id, stage, pid FROM jobs WHERE state='running'").fetchall()
-        finally:
-            db.close()
-    except sqlite3.Error:
-        return []
-
-
-def _held_by(root: Path, pids: list[int]) -> list[tuple[str, str, int]]:
-    return [j for j in _running_jobs(root) if j[2] in pids]
-
-
 def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
+    """SIGKILLs at random moments of a job, of the whole command, and inside the named windows
+    (a checkpoint and the mesh written but not renamed, a ledger transaction not committed);
+    scripts/benchmark_faults.py does the same with >= 20 kills."""
     tmp, data, _ = cohort
     manifest = write_cohort(tmp, data, GOOD, out="faulty")
     root = tmp / "faulty"
     rng = random.Random(20240607)
-    kills: list[str] = []
-    runs = 0
-    while True:
-        runs += 1
-        assert runs <= 20, f"not done after {runs - 1} runs; kills: {kills}"
-        log = open(tmp / f"faulty_run{runs}.log", "w")
-        p = subprocess.Popen(_process_cmd(manifest), stdout=log, stderr=log, env=ENV,
-                             start_new_session=True)
-        # kill points spread over the run: once a worker holds a job, a random moment later
-        # the worker holding one (its stage is whatever runs then), or the whole command
-        while len(kills) < 6 and p.poll() is None:
-            deadline = time.monotonic() + 30
-            while (p.poll() is None and time.monotonic() < deadline
-                   and not _held_by(root, _children(p.pid))):
-                time.sleep(0.05)
-            time.sleep(rng.uniform(0.0, 1.5))
-            if p.poll() is not None:
-                break
-            if len(kills) == 2:
-                os.killpg(p.pid, signal.SIGKILL)  # the command itself, workers and all
-                kills.append("command")
-                break
-            running = _held_by(root, _children(p.pid))
-            if running:
-                seq, stage, pid = rng.choice(running)
-                os.kill(pid, signal.SIGKILL)
-                kills.append(f"{seq}/{stage}")
-            elif (kids := _children(p.pid)):
-                os.kill(rng.choice(kids), signal.SIGKILL)
-                kills.append("idle worker")
-        rc = p.wait(timeout=300)
-        log.close()
-        if len(kills) >= 5 and rc == 0:
+    faulty = FaultyCommand(tmp, manifest, rng)
+    plan = ["checkpoint write", "random", "mesh export", "ledger commit", "command", "random"]
+    kills, missed = [], []
+    for kind in plan:
+        hit = next((h for _ in range(3) if (h := faulty.kill(kind)) is not None), None)
+        (kills if hit else missed).append(hit or kind)
+    faulty.finish()
+    for _ in range(3):  # no faults now: rerun until done
+        res = _run(_process_cmd(manifest))
+        if res.returncode == 0:
             break
-    print(f"{runs} runs, kills: {kills}")  # the loop only ends with >= 5 kills and rc 0
-    assert sum("/" in k for k in kills) >= 4, kills  # most kills hit a worker holding a job
+    assert res.returncode == 0, res.stderr[-2000:]
+    print(f"{faulty.commands + 1} commands, kills: {kills}")
+    assert not missed, (missed, kills)
+    # a named window was hit while its temporary file existed
+    assert all("temp not seen" not in k for k in kills), kills
     time.sleep(0.5)  # workers of a killed command notice within a heartbeat and exit
-    rows = _ledger_rows(root)
-    assert {r["state"] for r in rows} == {"done"} and len(rows) == 15
-    # no temporary left behind under the final names' folders, and nothing half-written
-    leftovers = [p for p in root.rglob("*") if ".part" in p.name]
-    assert not leftovers, leftovers
+    chk = check_cohort(root)
+    assert chk.states == {"done"} and chk.n_jobs == 15, chk
+    assert not chk.leftovers, chk.leftovers  # no temporary left behind
+    # nothing done was done again: every job recorded `ran` once over all the commands
+    assert chk.n_ran == 15 and not chk.ran_more_than_once, chk
     for seq in GOOD:
         assert_same_outputs(tmp / "ref" / seq, root / seq)
+
+
+def test_a_disk_filling_up_during_a_checkpoint_keeps_the_previous_one(cohort):
+    tmp, data, _ = cohort
+    manifest = write_cohort(tmp, data, GOOD[:1], out="tmpfs/out")
+    r = disk_full_during_checkpoint(tmp, manifest, tmp / "tmpfs", GOOD[0],
+                                    lambda root: assert_same_outputs(tmp / "ref" / GOOD[0],
+                                                                     root / GOOD[0]))
+    if r.skipped:
+        pytest.skip(r.skipped)
+    assert r.rc_full == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert len(r.error_lines) == 1, r.stderr[-2000:]
+    assert "disk full" in r.error_lines[0] and "tmpfs/out/tiny_000" in r.error_lines[0]
+    # the checkpoint before still loads, the one being written left nothing
+    assert r.previous_loads and r.checkpoints_after == r.checkpoints_before == ["000003.pt"]
+    assert not r.leftovers, r.leftovers
+    # once space is freed, the rerun resumes from it to the uninterrupted outputs
+    assert r.rc_resume == 0, r.stderr[-2000:]
+    assert "resumed after frame 3" in r.slam_note and r.compared > 10, r
 
 
 def test_two_commands_at_once_never_run_a_job_twice(cohort):

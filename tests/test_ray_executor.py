@@ -5,6 +5,7 @@ import os
 
 import pytest
 from cohortfactory import assert_same_outputs, make_dataset, write_cohort
+from faultkit import ray_task_pids
 
 from endomd_batch.batch.cohort import RunOptions, run_cohort
 from endomd_batch.batch.ledger import Ledger
@@ -65,3 +66,50 @@ def test_an_unreachable_ray_address_is_a_one_line_error_at_once():
     with pytest.raises(EndoMDError, match=f"cannot reach Ray at 127.0.0.1:{port}"):
         check_reachable(f"127.0.0.1:{port}")
     assert time.monotonic() - t0 < 5
+
+
+def test_a_ray_worker_killed_mid_job_is_retried_and_the_cohort_completes(tmp_path, ray_local):
+    import random
+    import signal
+    import threading
+    import time
+
+    from faultkit import running_jobs
+
+    ids = make_dataset(tmp_path / "data", 1, frames=8)
+    local = run_cohort(_load(write_cohort(tmp_path, tmp_path / "data", ids, out="local")),
+                       log=lambda s: None, options=RunOptions(workers=2, devices="cpu"))
+    assert all(o.ok for o in local)
+    root = tmp_path / "ray"
+    killed: list[int] = []
+    stop = threading.Event()
+
+    def killer():  # the Ray worker running the SLAM job, a moment into it
+        rng = random.Random(7)
+        while not stop.is_set() and not killed:
+            if any(j[1] == "slam" for j in running_jobs(root)):
+                time.sleep(rng.uniform(0.2, 1.0))
+                tasks = ray_task_pids(os.getpid())
+                if tasks:
+                    os.kill(tasks[0], signal.SIGKILL)
+                    killed.append(tasks[0])
+            time.sleep(0.02)
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    try:
+        res = run_cohort(_load(write_cohort(tmp_path, tmp_path / "data", ids, out="ray")),
+                         log=lambda s: None,
+                         options=RunOptions(workers=2, devices="cpu", executor="ray"))
+    finally:
+        stop.set()
+        thread.join(5)
+    assert killed, "no Ray task was seen running the SLAM"
+    assert all(o.ok for o in res), [o.message for o in res]
+    with Ledger(root / "ledger.sqlite") as led:
+        retries = led.events("retry")
+        slam = next(r for r in led.jobs() if r.stage == "slam")
+    assert len(retries) == 1 and "Ray task failed" in retries[0]["detail"], \
+        [dict(r) for r in retries]
+    assert slam.state == "done" and slam.attempts == 2
+    assert_same_outputs(tmp_path / "local" / ids[0], root / ids[0])
