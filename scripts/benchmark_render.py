@@ -9,7 +9,8 @@ row before it; on a CUDA machine also both GPU backends and gsplat at 675x540 wi
 
 Each configuration runs in a fresh subprocess so that its peak resident memory can be measured
 (peak RSS minus RSS before the first render). Time = best and median of --reps runs after one
-warm-up; the loss is sum(rgb) + sum(depth) + sum(alpha), backward to every parameter and the pose.
+warm-up, wall clock, and the best CPU time of the process (all threads: on a machine shared with
+other work it is the steadier figure); the loss is sum(rgb) + sum(depth) + sum(alpha), backward to every parameter and the pose.
 On a shared machine the best of several runs is the figure to compare; with more torch threads
 than free cores, OpenMP's spin-waiting can slow every run many-fold (use --threads 1 or
 OMP_WAIT_POLICY=PASSIVE there).
@@ -20,9 +21,12 @@ OMP_WAIT_POLICY=PASSIVE there).
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: no spin-waiting on shared cores
+
 import argparse
 import json
-import os
 import resource
 import subprocess
 import sys
@@ -76,7 +80,7 @@ def run_one(n: int, width: int, height: int, device: str, backend: str, reps: in
         base_cuda = torch.cuda.memory_allocated(dev)
     r = step()  # warm-up
     sync()
-    times, fwd = [], []
+    times, fwd, cpu = [], [], []
     for _ in range(reps):
         sync()
         t0 = time.perf_counter()
@@ -84,15 +88,18 @@ def run_one(n: int, width: int, height: int, device: str, backend: str, reps: in
             render(g, cam, pose, settings)
         sync()
         t1 = time.perf_counter()
+        c1 = time.process_time()
         step()
         sync()
         t2 = time.perf_counter()
+        cpu.append(time.process_time() - c1)
         fwd.append(t1 - t0)
         times.append(t2 - t1)
     times.sort()
     out = {
         "n": n, "width": width, "height": height, "device": device, "backend": backend,
         "best_s": times[0], "median_s": times[len(times) // 2], "fwd_nograd_s": min(fwd),
+        "cpu_best_s": min(cpu),
         "alpha_mean": float(r.alpha.detach().mean()),
         "visible": int(r.static.visible.sum()),
         "threads": torch.get_num_threads(),
@@ -157,7 +164,8 @@ def main() -> None:
           f"reps={a.reps}, CPU threads={a.threads or torch.get_num_threads()}, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}")
     header = ("| device | backend | N | image | fwd+bwd best (ms) | median (ms) | fwd no-grad (ms) "
-              "| peak mem (MB) | mean alpha | issue bar (ms) | time vs torch | peak vs torch |")
+              "| CPU time best (ms) | peak mem (MB) | mean alpha | issue bar (ms) | time vs torch "
+              "| CPU time vs torch | peak vs torch |")
     print(header)
     print("|---" * (header.count("|") - 1) + "|")
     base = {}
@@ -170,16 +178,19 @@ def main() -> None:
         bar = BAR_S.get((run["n"], run["width"], run["height"])) if run["device"] == "cpu" else None
         dev = res.get("device_name", "cpu")
         key = (run["device"], run["n"], run["width"], run["height"])
-        rel_t = rel_m = ""
+        rel_t = rel_c = rel_m = ""
         if res["backend"] == "torch":
             base[key] = res
         elif key in base:
             rel_t = f"{res['best_s'] / base[key]['best_s']:.2f}×"
+            rel_c = f"{res['cpu_best_s'] / base[key]['cpu_best_s']:.2f}×"
             rel_m = f"{res['peak_mb'] / max(base[key]['peak_mb'], 1e-9):.2f}×"
         print(f"| {dev} | {res['backend']} | {res['n']} | {res['width']}x{res['height']} "
               f"| {1e3 * res['best_s']:.1f} | {1e3 * res['median_s']:.1f} "
-              f"| {1e3 * res['fwd_nograd_s']:.1f} | {res['peak_mb']:.0f} | {res['alpha_mean']:.2f} "
-              f"| {'' if bar is None else f'{1e3 * bar:.0f}'} | {rel_t} | {rel_m} |", flush=True)
+              f"| {1e3 * res['fwd_nograd_s']:.1f} | {1e3 * res['cpu_best_s']:.1f} "
+              f"| {res['peak_mb']:.0f} | {res['alpha_mean']:.2f} "
+              f"| {'' if bar is None else f'{1e3 * bar:.0f}'} | {rel_t} | {rel_c} | {rel_m} |",
+              flush=True)
 
 
 if __name__ == "__main__":

@@ -66,8 +66,9 @@ def _instrument(acc: dict) -> None:
                           ("_blend_backward", "blend bwd")):
             if hasattr(rc, name):
                 setattr(rc, name, _timed(acc, key, getattr(rc, name)))
-    mapper.densify_from_frame = _timed(acc, "densify+prune", mapper.densify_from_frame)
-    mapper.prune = _timed(acc, "densify+prune", mapper.prune)
+    for name in ("densify_from_frame", "prune", "prune_mask", "remove_gaussians"):
+        if hasattr(mapper, name):  # whichever of these the mapper imports
+            setattr(mapper, name, _timed(acc, "densify+prune", getattr(mapper, name)))
     mapper.mapping_loss = _timed(acc, "loss", mapper.mapping_loss)
     GaussianField.step = _timed(acc, "adam step", GaussianField.step)
     torch.Tensor.backward = _timed(acc, "backward total", torch.Tensor.backward)
