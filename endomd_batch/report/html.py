@@ -179,8 +179,10 @@ def colours_note(cfg: EndoMDConfig) -> str:
 def _figure_html(fig, div_id: str, post_script: str | None = None) -> str:
     import plotly.io as pio
 
+    # a dict is the 3D view's figure, already complete (its big traces skip plotly's validators)
     return pio.to_html(fig, full_html=False, include_plotlyjs=False, div_id=div_id,
-                       config=PLOT_CONFIG, post_script=post_script)
+                       config=PLOT_CONFIG, post_script=post_script,
+                       validate=not isinstance(fig, dict))
 
 
 def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:

@@ -12,6 +12,7 @@ other with it (a few lines of JS on plotly's relayout event).
 
 from __future__ import annotations
 
+import base64
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -115,6 +116,14 @@ def scene_data(out_dir: Path, metrics: dict, max_triangles: int = MAX_TRIANGLES,
                      gt_in_map_frame(out_dir, metrics, ts_e, P), dict(zip(frames, P)))
 
 
+def _typed(a: np.ndarray) -> dict:
+    """plotly.js's typed-array form of a 1-D array (float32 or int32, base64)."""
+    a = np.ascontiguousarray(a, dtype=np.int32 if np.issubdtype(a.dtype, np.integer)
+                             else np.float32)
+    return {"dtype": "i4" if a.dtype == np.int32 else "f4",
+            "bdata": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
 def _hex(colors: np.ndarray) -> list[str]:
     c = np.clip(np.asarray(colors) * 255 + 0.5, 0, 255).astype(np.uint8)
     return [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in c]
@@ -160,7 +169,8 @@ def _default_camera(data: SceneData, pts: np.ndarray, lo: np.ndarray, hi: np.nda
 
 def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
                 size: tuple[int, int] | None):
-    """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both."""
+    """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both, as a figure
+    dict (serialise with validate=False)."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
@@ -168,22 +178,24 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
                         horizontal_spacing=0.01, subplot_titles=(
                             "mesh.ply — lit colours (as the scope saw)",
                             "Gaussian centres — stored colour (albedo)"))
-    f32 = np.float32
+    # the two big layers are plain trace dicts with base64 typed arrays: plotly's validators
+    # check colour strings one by one (15 s for 60k markers), and these are built right here
+    heavy = []
     if data.mesh is not None:
         v, t, c = data.mesh
-        fig.add_trace(go.Mesh3d(
-            x=v[:, 0].astype(f32), y=v[:, 1].astype(f32), z=v[:, 2].astype(f32),
-            i=t[:, 0].astype(np.int32), j=t[:, 1].astype(np.int32), k=t[:, 2].astype(np.int32),
+        heavy.append(dict(
+            type="mesh3d", scene="scene", x=_typed(v[:, 0]), y=_typed(v[:, 1]),
+            z=_typed(v[:, 2]), i=_typed(t[:, 0]), j=_typed(t[:, 1]), k=_typed(t[:, 2]),
             vertexcolor=_hex(c), name=f"mesh ({len(t)} triangles)", showlegend=True,
             legendgroup="mesh", hoverinfo="skip", flatshading=False, opacity=MESH_OPACITY,
-            lighting=dict(ambient=0.7, diffuse=0.4, specular=0.0, roughness=1.0, fresnel=0.0)),
-            row=1, col=1)
+            lighting=dict(ambient=0.7, diffuse=0.4, specular=0.0, roughness=1.0, fresnel=0.0)))
     if data.points is not None:
         p, c = data.points
-        fig.add_trace(go.Scatter3d(
-            x=p[:, 0].astype(f32), y=p[:, 1].astype(f32), z=p[:, 2].astype(f32), mode="markers",
-            marker=dict(size=2, color=_hex(c)), name=f"Gaussian centres ({len(p)})",
-            legendgroup="gauss", hoverinfo="skip"), row=1, col=2)
+        heavy.append(dict(
+            type="scatter3d", scene="scene2", x=_typed(p[:, 0]), y=_typed(p[:, 1]),
+            z=_typed(p[:, 2]), mode="markers", marker=dict(size=2, color=_hex(c)),
+            name=f"Gaussian centres ({len(p)})", legendgroup="gauss", showlegend=True,
+            hoverinfo="skip"))
     layers = []  # (name, group, xyz, style) drawn in both scenes
     layers.append(("estimated trajectory", "est", data.est,
                    dict(mode="lines", line=dict(color="#1f77b4", width=5))))
@@ -249,7 +261,9 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
                                         showactive=True)] if buttons else [],
                       legend=dict(orientation="h", y=-0.02, itemclick="toggle",
                                   itemdoubleclick="toggleothers", groupclick="togglegroup"))
-    return fig
+    out = fig.to_dict()
+    out["data"] = heavy + out["data"]  # the mesh first: the opacity buttons restyle trace 0
+    return out
 
 
 # Dragging one scene turns the other the same way (plotly links no 3D cameras by itself);
