@@ -101,8 +101,9 @@ class FrameStoreWriter:
         c, lv = self.compression, self.level
         return (
             encode_chunk(rgb, c, lv, False),
-            encode_chunk(depth.astype(np.float32), c, lv, True),
-            encode_chunk(valid.astype(np.uint8), c, lv, False),
+            encode_chunk(depth.astype(np.float32, copy=False), c, lv, True),
+            encode_chunk(valid.view(np.uint8) if valid.dtype == bool else valid.astype(np.uint8),
+                         c, lv, False),
         )
 
     def write_encoded(self, position: int, chunks: tuple[bytes, ...]) -> None:

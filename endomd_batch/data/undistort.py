@@ -105,10 +105,10 @@ class RemapTables:
     depth_map_y: np.ndarray
     # int16 (4·H, W, 2) source (x, y) of each target pixel's 2×2 block: the floor neighbour,
     # then +x, +y, +xy (clipped to the last row/column, as a replicated border); and whether
-    # the floor neighbour lies inside the source (no block otherwise)
+    # the block may be used (floor neighbour inside the source, target pixel `inside`)
     depth_block_xy: np.ndarray
     depth_block_ok: np.ndarray  # bool (H, W)
-    depth_round_xy: np.ndarray  # int16 (H, W, 2): nearest source sample, -1 when outside
+    depth_round_xy: np.ndarray  # int16 (H, W, 2): nearest source sample, -1 outside / not inside
     inside: np.ndarray  # bool (H, W): target pixels whose source lies in the valid region
 
 
@@ -127,17 +127,18 @@ def build_remap(
     # aliasing a plain bilinear remap of a 2–3× larger image would have, and is cheap.
     levels = int(np.floor(np.log2(max(omni.a0 / pinhole.fx, 1.0))))
     prescale = 0.5**levels
-    # cv2.pyrDown keeps source pixel 2x at x: coordinates simply scale
-    map_x = (su * prescale).astype(np.float32)
-    map_y = (sv * prescale).astype(np.float32)
+    # cv2.pyrDown keeps source pixel 2x at x: coordinates simply scale. Target pixels outside
+    # the valid region sample far outside the image, so the remap's border value (0) blanks them
+    map_x = np.where(inside, su * prescale, -16.0).astype(np.float32)
+    map_y = np.where(inside, sv * prescale, -16.0).astype(np.float32)
     W, H = omni.width, omni.height
     fx = np.clip(np.floor(su), -1, W - 1).astype(np.int16)
     fy = np.clip(np.floor(sv), -1, H - 1).astype(np.int16)
     x1 = np.minimum(fx + 1, W - 1).astype(np.int16)
     y1 = np.minimum(fy + 1, H - 1).astype(np.int16)
     block = np.concatenate([np.stack(c, axis=-1) for c in ((fx, fy), (x1, fy), (fx, y1), (x1, y1))])
-    rx = np.clip(np.rint(su), -1, W - 1).astype(np.int16)
-    ry = np.clip(np.rint(sv), -1, H - 1).astype(np.int16)
+    rx = np.where(inside, np.clip(np.rint(su), -1, W - 1), -1).astype(np.int16)
+    ry = np.where(inside, np.clip(np.rint(sv), -1, H - 1), -1).astype(np.int16)
     return RemapTables(
         pinhole=pinhole,
         source_size=(W, H),
@@ -147,7 +148,7 @@ def build_remap(
         depth_map_x=su.astype(np.float32),
         depth_map_y=sv.astype(np.float32),
         depth_block_xy=np.ascontiguousarray(block),
-        depth_block_ok=(fx >= 0) & (fy >= 0),
+        depth_block_ok=(fx >= 0) & (fy >= 0) & inside,
         depth_round_xy=np.stack([rx, ry], axis=-1),
         inside=inside,
     )
@@ -159,11 +160,10 @@ def remap_rgb(rgb: np.ndarray, tables: RemapTables) -> np.ndarray:
     while s < 1.0:
         src = cv2.pyrDown(src)
         s *= 2.0
-    out = cv2.remap(
+    # pixels outside `inside` sample far off the image: 0
+    return cv2.remap(
         src, tables.rgb_map_x, tables.rgb_map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
     )
-    out[~tables.inside] = 0
-    return out
 
 
 def remap_depth(
@@ -191,11 +191,9 @@ def remap_depth(
     smooth = t.depth_block_ok & (lo > 0) & ((hi - lo) <= np.float32(edge_rel_tol) * lo)
     bilinear = cv2.remap(z_mm, t.depth_map_x, t.depth_map_y, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    nearest = at(t.depth_round_xy)
-    ok = (smooth | (nearest > 0)) & t.inside
-    out = np.where(smooth, bilinear, nearest)
-    out[~ok] = 0.0
-    return out.astype(np.float32, copy=False), ok
+    nearest = at(t.depth_round_xy)  # 0 where invalid or not `inside`
+    ok = smooth | (nearest > 0)
+    return np.where(smooth, bilinear, nearest), ok
 
 
 def corner_mask(rgb_samples: list[np.ndarray], threshold: int) -> np.ndarray:
