@@ -176,7 +176,7 @@ def main() -> int:
     rows: dict[str, list[dict]] = {r: [] for r in runs}
     t_start = time.perf_counter()
     for name, seed, clean_lens in seqs:
-        s = seed - args.seed
+        s = seed - 100  # the artefact counts vary with the seed as before (seeds 100, 101, …)
         if not (data / name).is_dir():
             spec = SynthSpec(name=name, frames=args.frames, seed=seed, flush_count=1,
                              flush_frames=max(4, args.frames // 10),

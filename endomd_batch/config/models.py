@@ -348,6 +348,11 @@ class LensEvidenceSettings(Section):
         "drop's inside refracts the moving scene, its rim stays); a larger enclosed region is "
         "more likely tissue seen between artefacts.",
     )
+    rim_close_px: int = Field(
+        7, ge=0, le=31,
+        description="Close gaps of the lens mask up to this width (px) before filling rims: the "
+        "NCC decides per patch, so a gap narrower than a patch is below its resolution (0: off).",
+    )
     occlusion_rel_tol: float = Field(
         0.1, gt=0.0,
         description="The earlier frame saw the point when its depth at the landing pixel is "

@@ -249,7 +249,11 @@ class LensEvidence:
         m = _sigmoid(self.lens_log_odds)
         called = m >= s.threshold
         max_area = int(s.fill_max_area_fraction * self.shape[0] * self.shape[1])
-        filled = fill_rims(called, max_area)
+        closed = called
+        if s.rim_close_px > 1:  # gaps narrower than the NCC's own resolution do not open a rim
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (s.rim_close_px, s.rim_close_px))
+            closed = cv2.morphologyEx(called.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+        filled = fill_rims(closed, max_area)
         new = filled & ~called
         if new.any():  # the inside of a closed rim takes the rim's mean evidence
             n, labels = cv2.connectedComponents(filled.astype(np.uint8), connectivity=8)

@@ -106,12 +106,13 @@ class TransientFrame:
     @property
     def mask(self) -> np.ndarray:
         """The transient mask the tool stands behind (the EXR's Y channel): α^t without lens
-        evidence; with it, max(α^t, m_t) where m_t calls the pixel lens artefact and α^t
-        elsewhere — the field may claim what the evidence cannot see (little flow, no texture),
-        and the evidence's soft values below its threshold are not a claim."""
+        evidence; with it, m_t where the evidence calls the pixel lens artefact and 0 elsewhere.
+        α^t is the decomposition's explanation of the frame, which absorbs model error too (on a
+        clean lens it covers ≈ 15 % of the pixels, README "Lens evidence"): it stays in
+        transient_renders.h5 for the composite, but is no claim about the lens."""
         if self.lens is None:
             return self.alpha
-        return np.where(self.lens_mask, np.maximum(self.alpha, self.lens), self.alpha)
+        return np.where(self.lens_mask, self.lens, 0.0).astype(np.float32)
 
 
 @dataclass
@@ -461,6 +462,10 @@ class SlamSystem:
             "chain": [(int(i), t(p)) for i, p in self.chain],
             "prev": None if self.prev is None else int(self.prev[0].position),
             "window": [(v.position, v.world_to_camera.detach().cpu().clone()) for v in self.window],
+            # the window keyframes' lens evidence from their own time (weights their steps)
+            "window_lens": [None if v.lens is None else
+                            (v.lens.detach().cpu().clone(), v.trust.detach().cpu().clone())
+                            for v in self.window],
             "keyframe_positions": [int(p) for p in self.keyframe_positions],
             "transient_alpha_prev": None if self.transient_alpha_prev is None
             else t(self.transient_alpha_prev),
@@ -507,10 +512,13 @@ class SlamSystem:
             f = frame(int(state["prev"]))
             self.prev = (MatchImage(f.position, f.rgb), DepthView(f.depth, f.valid))
         self.window.clear()
-        for pos, w2c in state["window"]:
+        lens_of = state.get("window_lens") or [None] * len(state["window"])
+        for (pos, w2c), lens in zip(state["window"], lens_of):
             f = frame(int(pos))
             view = MapView.from_numpy(f.rgb, f.depth, f.valid, np.eye(4), self.device, f.position)
             view.world_to_camera = w2c.to(self.device)
+            if lens is not None:
+                view.lens, view.trust = lens[0].to(self.device), lens[1].to(self.device)
             self.window.append(view)
         self.keyframe_positions = list(state["keyframe_positions"])
         a = state["transient_alpha_prev"]

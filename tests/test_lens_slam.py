@@ -1,0 +1,110 @@
+"""Lens evidence inside the SLAM stage: outputs (EXR channels, frames.csv) and exact resume."""
+
+from __future__ import annotations
+
+import filecmp
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from endomd_batch.batch.slam_stage import run_slam_stage
+from endomd_batch.config import IngestSettings, load_config
+from endomd_batch.data.ingest import ingest_sequence
+from endomd_batch.data.synth import SynthSpec, generate_sequence
+from endomd_batch.export.exr import read_exr_channels
+from endomd_batch.export.frames_csv import read_frames_csv
+from endomd_batch.splat.ply import read_ply
+
+pytestmark = pytest.mark.slow
+OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=torch",
+             "densify.pixel_stride_px=2", "decomposition.transient_per_frame=60",
+             "checkpoint.every_frames=4", "decomposition.lens_evidence.enabled=true"]
+
+
+class Interrupt(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("lens")
+    generate_sequence(root, SynthSpec(name="s", frames=24, width=337, height=270, seed=11,
+                                      flush_count=1, flush_frames=4, drop_count=2,
+                                      debris_count=2))
+    ingest_sequence(root / "s", root / "frames.h5", IngestSettings(width_px=112, height_px=90))
+    return root / "frames.h5"
+
+
+@pytest.fixture(scope="module")
+def reference(store, tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("ref")
+    run_slam_stage(store, out, load_config(None, OVERRIDES))
+    return out
+
+
+def test_outputs_carry_the_evidence(reference):
+    rows = read_frames_csv(reference / "frames.csv")
+    assert "lens_fraction" in rows[0]
+    fractions = [float(r["lens_fraction"]) for r in rows]
+    assert all(0.0 <= f <= 1.0 for f in fractions)
+    exrs = sorted((reference / "transient").iterdir())
+    assert len(exrs) == len(rows)
+    for p, row in zip(exrs, rows):
+        assert p.name == f"{int(row['frame']):04d}.exr"
+        ch = read_exr_channels(p)
+        assert set(ch) == {"Y", "lens"}
+        # frames.csv's share of pixels called lens is the EXR mask's
+        assert abs(float(row["lens_fraction"]) - float((ch["Y"] > 0).mean())) < 1e-4
+        lens = ch["lens"]
+        assert 0.0 <= lens.min() and lens.max() <= 1.0
+        # the mask the tool stands behind is the evidence where it calls lens, 0 elsewhere
+        called = lens >= 0.5
+        np.testing.assert_array_equal(ch["Y"][called], lens[called])
+        assert not ch["Y"][~called].any()
+    # after the first frames the camera has moved: some pixels have left the prior
+    lens_last = read_exr_channels(exrs[-1])["lens"]
+    assert np.abs(lens_last - 0.05).max() > 0.05
+
+
+def test_resume_with_lens_evidence_equals_an_uninterrupted_run(store, reference, tmp_path):
+    torch.set_num_threads(1)
+
+    def progress(done, total, log):
+        if done == 10:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        run_slam_stage(store, tmp_path, load_config(None, OVERRIDES), progress=progress)
+    res = run_slam_stage(store, tmp_path, load_config(None, OVERRIDES))
+    assert res.resumed_from == 8
+    assert filecmp.cmp(reference / "trajectory.txt", tmp_path / "trajectory.txt", shallow=False)
+    a, b = read_ply(reference / "static_gaussians.ply"), read_ply(tmp_path / "static_gaussians.ply")
+    assert torch.equal(a.means, b.means) and torch.equal(a.colors, b.colors)
+    for p in sorted((reference / "transient").iterdir()):
+        ca, cb = read_exr_channels(p), read_exr_channels(tmp_path / "transient" / p.name)
+        for k in ca:
+            np.testing.assert_array_equal(ca[k], cb[k])
+    fa = [{k: v for k, v in r.items() if not k.endswith("_ms")}
+          for r in read_frames_csv(reference / "frames.csv")]
+    fb = [{k: v for k, v in r.items() if not k.endswith("_ms")}
+          for r in read_frames_csv(tmp_path / "frames.csv")]
+    assert fa == fb
+
+
+def test_evidence_without_the_transient_field(store, tmp_path):
+    """Decomposition off: the evidence still weights the static map and is exported alone."""
+    torch.set_num_threads(1)
+    run_slam_stage(store, tmp_path, load_config(None, OVERRIDES + ["decomposition.enabled=false"]))
+    rows = read_frames_csv(tmp_path / "frames.csv")
+    assert all(r["transient_fraction"] == "" for r in rows)
+    assert all(r["lens_fraction"] != "" for r in rows)
+    exrs = sorted((tmp_path / "transient").iterdir())
+    assert len(exrs) == len(rows)
+    ch = read_exr_channels(exrs[-1])
+    # no transient field: the mask is the evidence where it calls lens, and zero elsewhere
+    called = ch["lens"] >= 0.5
+    np.testing.assert_array_equal(ch["Y"][called], ch["lens"][called])
+    assert not ch["Y"][~called].any()
