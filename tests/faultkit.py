@@ -174,14 +174,14 @@ def temp_of(root: Path, name: str) -> bool:
 
 
 def plan_kills(n: int, rng: random.Random) -> list[str]:
-    """n kills: 3 in each named window and 2 of the whole command, the rest random; the
-    windows early (the SLAM's and the mesh's exist only while there is SLAM work left)."""
-    named = [k for k in WINDOWS for _ in range(3)]
+    """n kills: 3 in each named window and 2 of the whole command, the rest random. The
+    checkpoint windows come first (they exist only while SLAM work is left), then the mesh's,
+    then the ledger's (always there); a random or command kill between any two."""
+    named = ["checkpoint write"] * 3 + ["mesh export"] * 3 + ["ledger commit"] * 3
     rest = ["command"] * 2 + ["random"] * max(0, n - len(named) - 2)
-    rng.shuffle(named)
     rng.shuffle(rest)
     out = []
-    while named or rest:  # mostly alternating, windows first
+    while named or rest:
         for src in (named, rest):
             if src:
                 out.append(src.pop(0))

@@ -64,7 +64,7 @@ def test_a_schema_2_ledger_is_migrated_and_keeps_its_jobs(tmp_path):
         assert len(led.events("migrated")) == 1
 
 
-def test_records_come_back_with_the_claim_and_a_failure_drops_them(tmp_path):
+def test_records_come_back_with_the_claim_and_outlive_a_failed_retry(tmp_path):
     with Ledger(tmp_path / "l.sqlite") as led:
         led.enqueue("r", [("a", "export", 0, 3, {})], max_attempts=3)
         w = _worker()
@@ -75,8 +75,11 @@ def test_records_come_back_with_the_claim_and_a_failure_drops_them(tmp_path):
         led.enqueue("r2", [("a", "export", 0, 3, {})], max_attempts=3)
         c = led.claim(w, ["a"])
         assert c.outputs == out and c.recorded["outputs"] == [out[0].to_dict()]
-        led.fail(c, w, "disk full", 0.1)  # its files may be half-replaced now
-        assert led.outputs("a", "export") == ()
+        # a retry (here: its worker was killed while it checked the files) still compares with
+        # the last success; a file it replaced would no longer match the record
+        led.fail(c, w, "worker died", 0.1)
+        c = led.claim(w, ["a"])
+        assert (c.attempt, c.input_hash, c.outputs) == (2, "i", out)
 
 
 def test_verify_names_missing_truncated_and_altered_files(tmp_path):

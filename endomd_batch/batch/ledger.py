@@ -386,11 +386,11 @@ class Ledger:
                  max_attempts: int, error: str, worker: str | None) -> str:
         error = one_line(error)
         state = PENDING if attempts < max_attempts else FAILED
-        db.execute(
-            "UPDATE jobs SET state=?, error=?, finished_at=?, input_hash=NULL, config_hash=NULL"
-            " WHERE seq_id=? AND stage=?", (state, error, time.time(), seq_id, stage))
-        # what it wrote before may be half-replaced now: its records no longer describe the files
-        db.execute("DELETE FROM outputs WHERE seq_id=? AND stage=?", (seq_id, stage))
+        # the record of its last success stays: a retry whose inputs and files are still those
+        # of that success is `unchanged` (a worker killed while it checked them must not make
+        # the stage run again), and a file the failed attempt replaced no longer matches it
+        db.execute("UPDATE jobs SET state=?, error=?, finished_at=? WHERE seq_id=? AND stage=?",
+                   (state, error, time.time(), seq_id, stage))
         self._event(seq_id, stage, "failed" if state == FAILED else "retry", worker, error)
         if state == FAILED:
             # the later stages of this sequence cannot run: say why instead of leaving them pending
