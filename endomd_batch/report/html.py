@@ -44,7 +44,7 @@ th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}
 tr.stat td{background:#fafafa;font-weight:600}
 img{max-width:100%;border:1px solid #ddd;margin:0.3em 0}
 .na{color:#999}.note{color:#555;font-size:0.85em}
-td.thumbs{white-space:nowrap;padding:2px;min-width:300px}
+.scroll{overflow-x:auto}td.thumbs{white-space:nowrap;padding:2px;min-width:300px}
 td.thumbs img{width:96px;max-width:none;margin:0 1px;border:0;vertical-align:middle}
 tr.failed td{background:#fff4f4}td.error{color:#a40000;text-align:left;font-size:0.85em;
 max-width:60em}.formula{font-family:ui-monospace,Menlo,Consolas,monospace;background:#f6f6f6;
@@ -65,21 +65,24 @@ def _num(x: float | None, decimals: int) -> str:
     return '<span class="na">n/a</span>' if x is None else f"{x:.{decimals}f}"
 
 
-def _thumbs_cell(sid: str, seq: str, state: SequenceState | None, has_thumbs: bool) -> str:
+def _thumbs_cell(sid: str, state: SequenceState | None, has_thumbs: bool) -> str:
+    """Three thumbnails linking to the page; a failure's error instead (or, when an earlier
+    run's outputs are still there, under them)."""
+    why = (f'<div class="error">{html.escape(state.message)}</div>'
+           if state is not None and (state.failed or not has_thumbs) else "")
     if has_thumbs:
         imgs = "".join(f'<img src="{sid}/thumb_{v}.png" alt="{sid}: mesh, {v} view" '
                        f'title="{v} view">' for v in VIEWS)
-        return f'<td class="thumbs"><a href="{sid}/index.html">{imgs}</a></td>'
-    why = state.message if state is not None else "no mesh.ply"
-    return f'<td class="error">{html.escape(why)}</td>'
+        return f'<td class="thumbs"><a href="{sid}/index.html">{imgs}</a>{why}</td>'
+    return f'<td class="error">{why or "no mesh.ply"}</td>'
 
 
 def _cohort_table(rows: list[dict], states: dict[str, SequenceState],
                   thumbs: set[str]) -> str:
     cols = [c for c in COLUMNS if c[0] in TABLE1] + [c for c in COLUMNS if c[0] not in TABLE1]
     head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h, _ in cols)
-    out = [f"<table><tr><th>Sequence</th><th>mesh (side / top / end)</th><th>memory</th>"
-           f"<th>decomp.</th>{head}</tr>"]
+    out = ['<div class="scroll"><table><tr><th>Sequence</th><th>mesh (side / top / end)</th>'
+           f"<th>memory</th><th>decomp.</th>{head}</tr>"]
     for r in rows:
         sid = html.escape(r["sequence"])
         st = states.get(r["sequence"])
@@ -87,7 +90,7 @@ def _cohort_table(rows: list[dict], states: dict[str, SequenceState],
         cells = "".join(f"<td>{_num(r[n], d)}</td>" for n, _, _, d in cols)
         cls = ' class="failed"' if st is not None and st.failed else ""
         out.append(f'<tr{cls}><td><a href="{sid}/index.html">{sid}</a></td>'
-                   f"{_thumbs_cell(sid, r['sequence'], st, r['sequence'] in thumbs)}"
+                   f"{_thumbs_cell(sid, st, r['sequence'] in thumbs)}"
                    f"{flags}{cells}</tr>")
     evaluated = {r["sequence"] for r in rows}
     for seq, st in sorted(states.items()):
@@ -101,7 +104,7 @@ def _cohort_table(rows: list[dict], states: dict[str, SequenceState],
         cells = "".join(f"<td>{_num(mean_std([r[n] for r in rows])[k], d)}</td>"
                         for n, _, _, d in cols)
         out.append(f'<tr class="stat"><td>{label}</td><td></td><td></td><td></td>{cells}</tr>')
-    out.append("</table>")
+    out.append("</table></div>")
     return "\n".join(out)
 
 
