@@ -56,6 +56,31 @@ class LensFrame:
     depth: np.ndarray  # (H, W) mm
     valid: np.ndarray  # (H, W) bool: valid depth inside the scope's view
     pose: np.ndarray  # (4, 4) camera-to-world
+    stats: PatchStats  # the texture's patch means and variances (computed once per frame)
+
+
+@dataclass(frozen=True)
+class PatchStats:
+    """Box-filtered mean and variance of an image over square patches."""
+
+    mean: np.ndarray
+    var: np.ndarray
+
+    @classmethod
+    def of(cls, a: np.ndarray, patch_px: int) -> PatchStats:
+        m = _box(a, patch_px)
+        return cls(m, np.maximum(_box(a * a, patch_px) - m * m, 0.0))
+
+
+def _box(x: np.ndarray, patch_px: int) -> np.ndarray:
+    return cv2.boxFilter(x, cv2.CV_32F, (patch_px, patch_px), borderType=cv2.BORDER_REFLECT)
+
+
+def _ncc(a: np.ndarray, sa: PatchStats, b: np.ndarray, sb: PatchStats, patch_px: int,
+         noise: float) -> np.ndarray:
+    cov = _box(a * b, patch_px) - sa.mean * sb.mean
+    s2 = np.float32(noise * noise)
+    return cov / np.sqrt((sa.var + s2) * (sb.var + s2))
 
 
 @dataclass(frozen=True)
@@ -94,14 +119,9 @@ def patch_ncc(a: np.ndarray, b: np.ndarray, patch_px: int, noise: float
     NCC = cov(a, b) / sqrt((var a + σ²)(var b + σ²)): zero-mean, so per-patch gain and offset
     do not matter; σ = `noise` regularises it, so a flat patch correlates with nothing (≈ 0)
     instead of with noise."""
-    k = (patch_px, patch_px)
-    box = lambda x: cv2.boxFilter(x, cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT)  # noqa: E731
-    ma, mb = box(a), box(b)
-    va = np.maximum(box(a * a) - ma * ma, 0.0)
-    vb = np.maximum(box(b * b) - mb * mb, 0.0)
-    cov = box(a * b) - ma * mb
-    s2 = np.float32(noise * noise)
-    return cov / np.sqrt((va + s2) * (vb + s2)), np.sqrt(va)
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    sa = PatchStats.of(a, patch_px)
+    return _ncc(a, sa, b, PatchStats.of(b, patch_px), patch_px, noise), np.sqrt(sa.var)
 
 
 def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
@@ -112,18 +132,18 @@ def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
     cv2.remap) and the point's depth there; `cur_to_prev` maps current camera coordinates to the
     earlier camera's (T_{t−k}^{-1} T_t)."""
     h, w = depth.shape
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    u = np.arange(w, dtype=np.float64)[None, :]
-    v = np.arange(h, dtype=np.float64)[:, None]
-    z = depth.astype(np.float64)
-    x, y = (u - cx) / fx * z, (v - cy) / fy * z
-    R, t = cur_to_prev[:3, :3], cur_to_prev[:3, 3]
-    xp = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
-    yp = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
-    zp = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
-    safe = np.where(zp > 1e-6, zp, np.inf)
-    return ((fx * xp / safe + cx).astype(np.float32), (fy * yp / safe + cy).astype(np.float32),
-            zp.astype(np.float32))
+    f32 = np.float32
+    fx, fy, cx, cy = (f32(K[0, 0]), f32(K[1, 1]), f32(K[0, 2]), f32(K[1, 2]))
+    rx = (np.arange(w, dtype=f32)[None, :] - cx) / fx  # x/z of each pixel's ray
+    ry = (np.arange(h, dtype=f32)[:, None] - cy) / fy
+    z = np.asarray(depth, f32)
+    R, t = cur_to_prev[:3, :3].astype(f32), cur_to_prev[:3, 3].astype(f32)
+    # R (z·(rx, ry, 1)) + t, row by row of R
+    xp = z * (R[0, 0] * rx + R[0, 1] * ry + R[0, 2]) + t[0]
+    yp = z * (R[1, 0] * rx + R[1, 1] * ry + R[1, 2]) + t[1]
+    zp = z * (R[2, 0] * rx + R[2, 1] * ry + R[2, 2]) + t[2]
+    inv_z = np.where(zp > 1e-6, 1.0 / np.maximum(zp, f32(1e-6)), f32(np.nan)).astype(f32)
+    return fx * xp * inv_z + cx, fy * yp * inv_z + cy, zp
 
 
 def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenceSettings
@@ -149,9 +169,10 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
     r = s.patch_px // 2
     kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
     both_ok = cv2.erode(both_ok.astype(np.uint8), kernel, borderValue=0).astype(bool)
-    scene, std = patch_ncc(cur.texture, warped, s.patch_px, s.noise_std)
-    lens, _ = patch_ncc(cur.texture, prev.texture, s.patch_px, s.noise_std)
-    usable = both_ok & (flow >= s.min_flow_px) & (std >= s.min_texture_std)
+    p, n = s.patch_px, s.noise_std
+    scene = _ncc(cur.texture, cur.stats, warped, PatchStats.of(warped, p), p, n)
+    lens = _ncc(cur.texture, cur.stats, prev.texture, prev.stats, p, n)
+    usable = both_ok & (flow >= s.min_flow_px) & (cur.stats.var >= s.min_texture_std ** 2)
     return PairEvidence(lens, scene, usable, flow)
 
 
@@ -197,9 +218,9 @@ class LensEvidence:
     # -- the per-frame update --------------------------------------------------------------------
     def frame(self, position: int, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
               pose: np.ndarray) -> LensFrame:
-        return LensFrame(position, texture_image(rgb, self.s.highpass_sigma_px),
-                         np.asarray(depth, np.float32), np.asarray(valid, bool),
-                         np.asarray(pose, np.float64))
+        tex = texture_image(rgb, self.s.highpass_sigma_px)
+        return LensFrame(position, tex, np.asarray(depth, np.float32), np.asarray(valid, bool),
+                         np.asarray(pose, np.float64), PatchStats.of(tex, self.s.patch_px))
 
     def update(self, cur: LensFrame, reliable: bool) -> LensMaps:
         """Decay, add frame t's evidence (only when its pose is reliable), and keep the frame as
@@ -231,8 +252,10 @@ class LensEvidence:
             ev = pair_evidence(cur, prev, self.K, self.s)
             best = np.maximum(ev.lens_ncc, ev.scene_ncc)
             decisive = ev.usable & (best >= self.s.match_ncc)
-            diff = np.clip((ev.lens_ncc - ev.scene_ncc) / self.s.ncc_difference_scale, -1.0, 1.0)
-            score_sum += np.where(decisive, diff, 0.0)
+            diff = (ev.lens_ncc - ev.scene_ncc) * np.float32(1.0 / self.s.ncc_difference_scale)
+            np.clip(diff, -1.0, 1.0, out=diff)
+            diff[~decisive] = 0.0
+            score_sum += diff
             n_decisive += decisive
             any_fail |= ev.usable & (best < self.s.fail_ncc)
         decided = n_decisive > 0
