@@ -178,3 +178,22 @@ def test_quiet_decoding_restores_the_log_level_and_still_fails_on_corrupt_bytes(
     with pytest.raises(InputError, match="corrupt or unreadable depth image"):
         c3vd.decode_depth_raw(tiff.read_bytes()[:200], tiff)
     assert cv2.utils.logging.getLogLevel() == before
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda s: (s / "rgb" / "0005.png").write_bytes(b"\x89PNG broken"), r"0005.png: corrupt"),
+    (lambda s: cv2.imwrite(str(s / "rgb" / "0007.png"), np.zeros((40, 50, 3), np.uint8)),
+     r"0007.png: frame size 50x40 differs from 80x64"),
+    (lambda s: (s / "depth" / "0000_depth.tiff").write_bytes(b"II*\x00 broken"),
+     r"0000_depth.tiff: corrupt"),
+])
+def test_a_bad_frame_inside_the_pipeline_fails_with_its_name_and_no_hang(tmp_path, mutate, match):
+    """Corner-mask frames (here 0 and 11) are decoded first and the pool decodes ahead while the
+    mask is made: a bad frame among either fails the ingest with its name, the other workers
+    stop, and no store is left."""
+    seq = write_plane_sequence(tmp_path / "root", n=12)
+    mutate(seq)
+    settings = SMALL.model_copy(update={"fov_mask_frames": 2})
+    with pytest.raises(InputError, match=match):
+        ingest_sequence(seq, tmp_path / "out" / "s.h5", settings)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -290,6 +290,7 @@ class _Decoded:
     """One frame's decoded source images and the hashes of their files' bytes."""
 
     rgb_path: Path
+    depth_path: Path
     bgr: np.ndarray  # (H, W, 3) uint8, OpenCV's channel order (the remap is per channel)
     code: np.ndarray  # (H, W) uint16 raw depth code
     rgb_hash: bytes
@@ -308,13 +309,8 @@ def _decode(files: c3vd.SequenceFiles, i: int) -> _Decoded:
     dep_b = c3vd.read_bytes(depth_path)
     bgr = c3vd.decode_bgr(rgb_b, rgb_path)
     code = c3vd.decode_depth_raw(dep_b, depth_path)
-    if code.shape != bgr.shape[:2]:
-        raise InputError(
-            f"depth is {code.shape[1]}x{code.shape[0]} but its RGB frame is "
-            f"{bgr.shape[1]}x{bgr.shape[0]}",
-            depth_path,
-        )
-    return _Decoded(rgb_path, bgr, code, hashlib.blake2b(rgb_b, digest_size=16).digest(),
+    return _Decoded(rgb_path, depth_path, bgr, code,
+                    hashlib.blake2b(rgb_b, digest_size=16).digest(),
                     hashlib.blake2b(dep_b, digest_size=16).digest())
 
 
@@ -322,7 +318,7 @@ def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: P
               settings: IngestSettings) -> _Geometry:
     """Corner mask, pinhole and remap tables from the sampled frames (the first sets the size)."""
     src_h, src_w = samples[0].bgr.shape[:2]
-    for d in samples[1:]:
+    for d in samples:
         _check_size(d, (src_w, src_h))
     intr = _match_intrinsics(intr_native, src_w, src_h, intr_path)
     valid_src = corner_mask([d.bgr for d in samples], settings.fov_mask_threshold)
@@ -332,9 +328,13 @@ def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: P
 
 
 def _check_size(d: _Decoded, size: tuple[int, int]) -> None:
+    """The RGB frame has the sequence's size (`size`: the first frame's), its depth the same."""
     h, w = d.bgr.shape[:2]
     if (w, h) != size:
         raise InputError(f"frame size {w}x{h} differs from {size[0]}x{size[1]}", d.rgb_path)
+    if d.code.shape != (h, w):
+        raise InputError(f"depth is {d.code.shape[1]}x{d.code.shape[0]} but its RGB frame is "
+                         f"{w}x{h}", d.depth_path)
 
 
 def _finish_frame(d: _Decoded, geom: _Geometry, settings: IngestSettings,
