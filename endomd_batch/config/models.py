@@ -348,6 +348,14 @@ class LensEvidenceSettings(Section):
         "drop's inside refracts the moving scene, its rim stays); a larger enclosed region is "
         "more likely tissue seen between artefacts.",
     )
+    free_space: bool = Field(
+        True,
+        description="A pixel whose 3D point (its depth) an earlier reliable frame saw through — "
+        "that frame measured a surface behind it, farther by more than occlusion_rel_tol — is "
+        "not static scene: it counts as 'both fail' (not trusted by the static map). This "
+        "catches depth readings of the artefact itself or of the scene refracted by a drop; "
+        "clean depth only violates it at depth edges, which are excluded.",
+    )
     rim_close_px: int = Field(
         7, ge=0, le=31,
         description="Close gaps of the lens mask up to this width (px) before filling rims: the "

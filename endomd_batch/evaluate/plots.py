@@ -118,7 +118,10 @@ def strip_figure(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
                               store.height, cfg)
     tr = TransientOutputs(out_dir)
     fig = _figure(figsize=(2.4 * 4, 2.0 * max(k, 1) + 0.4))
-    titles = ("observed", "composite Î", "static Î^s", "transient α^t")
+    # the EXR's Y channel: α^t, or with lens evidence the evidence's call (README "Lens evidence")
+    lens_on = cfg.decomposition.lens_evidence.enabled
+    titles = ("observed", "composite Î", "static Î^s",
+              "lens evidence mask (EXR Y)" if lens_on else "transient α^t")
     try:
         for r_i, i in enumerate(pick):
             obs = store.frame(pos_of[i]).rgb

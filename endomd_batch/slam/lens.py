@@ -91,6 +91,7 @@ class PairEvidence:
     scene_ncc: np.ndarray  # (H, W) NCC of the scene hypothesis
     usable: np.ndarray  # (H, W) bool: the pixel does not abstain for this pair
     flow_px: np.ndarray  # (H, W) rigid-flow magnitude
+    free_space: np.ndarray  # (H, W) bool: the earlier frame saw *through* the pixel's 3D point
 
 
 @dataclass(frozen=True)
@@ -162,8 +163,21 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
     seen_depth = cv2.remap(prev.depth.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    visible = np.abs(seen_depth - z_prev) <= s.occlusion_rel_tol * np.maximum(z_prev, 1e-6)
-    warp_ok = cur.valid & inside & seen_valid & visible & np.isfinite(map_x)
+    tol = s.occlusion_rel_tol * np.maximum(z_prev, 1e-6)
+    visible = np.abs(seen_depth - z_prev) <= tol
+    landed = cur.valid & inside & seen_valid & np.isfinite(map_x)
+    warp_ok = landed & visible
+    # free space: the earlier frame measured a surface *behind* the point, i.e. it looked
+    # through where the point would be — so the point is not static scene (a depth reading of
+    # the lens artefact itself, or of the scene refracted by a drop). Only where the earlier
+    # depth is smooth around the landing pixel: at a depth edge a pixel of pose error lands on
+    # the far side.
+    k3 = np.ones((3, 3), np.uint8)
+    spread = cv2.dilate(prev.depth, k3) - cv2.erode(prev.depth, k3)
+    smooth = cv2.remap((spread <= s.occlusion_rel_tol * prev.depth).astype(np.uint8), map_x,
+                       map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=0).astype(bool)
+    free_space = landed & smooth & (seen_depth - z_prev > tol)
     both_ok = warp_ok & prev.valid
     # a patch is only as good as its worst pixel: shrink the usable set by the patch radius
     r = s.patch_px // 2
@@ -173,7 +187,7 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
     scene = _ncc(cur.texture, cur.stats, warped, PatchStats.of(warped, p), p, n)
     lens = _ncc(cur.texture, cur.stats, prev.texture, prev.stats, p, n)
     usable = both_ok & (flow >= s.min_flow_px) & (cur.stats.var >= s.min_texture_std ** 2)
-    return PairEvidence(lens, scene, usable, flow)
+    return PairEvidence(lens, scene, usable, flow, free_space)
 
 
 def fill_rims(mask: np.ndarray, max_area_px: int) -> np.ndarray:
@@ -258,6 +272,8 @@ class LensEvidence:
             score_sum += diff
             n_decisive += decisive
             any_fail |= ev.usable & (best < self.s.fail_ncc)
+            if self.s.free_space:
+                any_fail |= ev.free_space
         decided = n_decisive > 0
         score = np.where(decided, score_sum / np.maximum(n_decisive, 1), 0.0).astype(np.float32)
         beta = self.s.evidence_per_frame
