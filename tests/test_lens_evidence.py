@@ -226,3 +226,33 @@ def test_retroactive_clean_up_removes_only_what_came_from_the_blob():
     densify_from_frame(mapper2.field, view.rgb, view.depth, cam, view.world_to_camera, cfg.densify)
     mapper2._record_provenance(0, view)
     assert mapper2.forget_lens_pixels(maps.lens_mask, ev.last_scene, 40, 32) == 0
+
+
+def test_free_space_violation_distrusts_depth_read_off_the_lens():
+    """A flat (textureless) blob whose depth reads 5 mm — the artefact's own depth — gives the NCC
+    nothing to decide on, but earlier frames saw the plane at 50 mm through where that point
+    would be: the pixel is not trusted. Clean depth on the same frames never violates."""
+    s = _settings()
+    ev, clean = LensEvidence(s, K, W, H), LensEvidence(s, K, W, H)
+    valid = np.ones((H, W), bool)
+    blob = _disk()
+    for t in range(12):
+        x = t * 0.5
+        rgb = _frame(x, False)
+        rgb[blob] = 120  # flat: no texture for the NCC
+        depth = np.full((H, W), Z, np.float32)
+        m_clean = clean.update(clean.frame(t, rgb, depth.copy(), valid, _pose(x)), True)
+        depth[blob] = 5.0
+        m = ev.update(ev.frame(t, rgb, depth, valid, _pose(x)), True)
+    assert np.mean(m.untrusted[_disk(-3)] >= 0.5) > 0.9
+    assert np.mean(m.untrusted[~_disk(4)] >= 0.5) < 0.01
+    assert np.mean(m_clean.untrusted >= 0.5) < 0.01
+    off = LensEvidence(_settings(free_space=False), K, W, H)
+    for t in range(12):
+        x = t * 0.5
+        rgb = _frame(x, False)
+        rgb[blob] = 120
+        depth = np.full((H, W), Z, np.float32)
+        depth[blob] = 5.0
+        m_off = off.update(off.frame(t, rgb, depth, valid, _pose(x)), True)
+    assert np.mean(m_off.untrusted[_disk(-3)] >= 0.5) < 0.1  # the NCC alone abstains there
