@@ -9,6 +9,8 @@ mapping:
   iterations: 8
 decomposition:
   transient_per_frame: 250
+  lens_evidence:
+    enabled: true   # not in the paper: artefacts fixed to the lens told from tissue by their motion (README "Lens evidence")
 densify:
   pixel_stride_px: 2     # one new Gaussian per 2×2 pixels: ~4× fewer Gaussians to render
 render:

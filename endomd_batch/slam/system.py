@@ -261,16 +261,14 @@ class SlamSystem:
         if tr is None and lens is None:
             return None
         h, w = self.camera.height, self.camera.width
-        if tr is None:
-            alpha, rgb = np.zeros((h, w), np.float32), None
+        if tr is None:  # lens evidence without the transient field
+            alpha = np.zeros((h, w), np.float32)
         else:
             alpha = tr.alpha.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
             self.transient_alpha_prev = alpha
         if self.on_transient is not None:
-            if tr is not None:
-                rgb = tr.rgb.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
-            else:
-                rgb = np.zeros((h, w, 3), np.float32)
+            rgb = np.zeros((h, w, 3), np.float32) if tr is None else \
+                tr.rgb.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
             self.on_transient(TransientFrame(
                 f.position, f.index, alpha, rgb,
                 None if lens is None else lens.lens, None if lens is None else lens.lens_mask))
@@ -386,13 +384,14 @@ class SlamSystem:
             torch.cuda.synchronize(self.device)
         track_ms = (time.perf_counter() - t0) * 1000.0
         mapped = ok or not memory
-        lens = None
-        if self.lens is not None:  # evidence from the frame's own pose, only when reliable
+        lens, map_ms = None, 0.0
+        if self.lens is not None:  # evidence from the frame's own pose, only when reliable;
+            t_lens = time.perf_counter()  # its time counts as mapping's (map_ms)
             lens = self.lens.update(self.lens.frame(f.position, f.rgb, f.depth, f.valid, pose),
                                     reliable=ok)
-        map_ms = 0.0
+            map_ms = (time.perf_counter() - t_lens) * 1000.0
         if mapped or self.mapper.decomposition:
-            map_ms = self._map(f, pose, is_kf, static=mapped, lens=lens)
+            map_ms += self._map(f, pose, is_kf, static=mapped, lens=lens)
         fraction = self._transient_out(f, lens)
         self.prev = (img, dv)
         log = FrameLog(
