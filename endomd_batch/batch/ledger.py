@@ -158,6 +158,10 @@ class Ledger:
             self.db.row_factory = sqlite3.Row
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("PRAGMA synchronous=NORMAL")
+            # checkpoint the WAL every 16 pages (default 1000: 4 MB): every heartbeat rewrites
+            # its job's row with the spec JSON, so the WAL would grow by pages a second; small,
+            # it leaves the disk's last space to the outputs and the ledger's own failure record
+            self.db.execute("PRAGMA wal_autocheckpoint=16")
             with self._write():
                 for stmt in _SCHEMA.split(";"):
                     if stmt.strip():
