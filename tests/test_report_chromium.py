@@ -207,6 +207,11 @@ def test_report_command_prints_the_page_and_the_folder_size(cohort):
     assert all(p.stat().st_size < 3_000_000 for p in index.parent.rglob("*.html"))
 
 
+def _exr_y(path: Path) -> np.ndarray:
+    with OpenEXR.File(str(path)) as f:
+        return np.array(f.channels()["Y"].pixels, dtype=np.float32)
+
+
 def test_report_pages_load_cleanly_offline_with_every_image(browser, cohort):
     report = cohort["index"].parent
     page = _open(browser, cohort["index"].as_uri())
@@ -226,7 +231,16 @@ def test_report_pages_load_cleanly_offline_with_every_image(browser, cohort):
         assert sub["scripts"] == [(report / "plotly.min.js").as_uri()]
         assert all(_inside(u, report) for u in sub["links"] + browser.requests()), url
         names = sorted(src for src, _, _ in sub["images"])
-        assert names == ["lens_strip.png", "rho.png", "strip.png", "trajectory.png"], url
+        # the lens strip shows the frames of most coverage: there is one exactly when some
+        # frame's mask (EXR Y) reaches the threshold (with lens evidence on, as in cpu.yaml, a
+        # tiny sequence may have none; the planted frame gives the first sequence one)
+        seq = url.split("/")[-2]
+        covered = any(float((_exr_y(p) >= 0.5).mean()) > 0
+                      for p in (cohort["root"] / seq / "transient").glob("*.exr"))
+        if seq == cohort["ids"][0]:
+            assert covered, url  # the planted mask
+        want = ["rho.png", "strip.png", "trajectory.png"]
+        assert names == sorted(want + ["lens_strip.png"] * covered), url
         assert all(done and width > 0 for _, done, width in sub["images"]), sub["images"]
         assert "What the colours mean" in sub["text"] and "albedo" in sub["text"]
 
@@ -310,17 +324,22 @@ def test_lens_timeline_shows_the_exr_masks_coverage(browser, cohort):
     traces = browser.evaluate("""Object.fromEntries(document.getElementById('lens-timeline')
         .data.map(t => [t.name, [Array.from(t.x), Array.from(t.y)]]))""")
     x, y = traces["transient mask coverage"]
-    expect = {}
+    expect, expect_lens = {}, {}
     for exr in sorted((seq / "transient").glob("*.exr")):
         with OpenEXR.File(str(exr)) as f:
-            expect[int(exr.stem)] = float(np.mean(f.channels()["Y"].pixels >= 0.5))
+            ch = f.channels()
+            expect[int(exr.stem)] = float(np.mean(ch["Y"].pixels >= 0.5))
+            if "lens" in ch:  # every frame with lens evidence on (cpu.yaml), else the planted
+                expect_lens[int(exr.stem)] = float(np.mean(ch["lens"].pixels >= 0.5))
     assert x == sorted(expect) and len(x) == 10
     assert y == pytest.approx([expect[f] for f in x], abs=1e-12)
     mask_share, lens_share = cohort["planted"]
     assert y[x.index(PLANTED_FRAME)] == pytest.approx(mask_share, abs=1e-12)
-    lx, ly = traces["lens evidence coverage"]  # only the planted frame has a lens channel
+    lx, ly = traces["lens evidence coverage"]
     assert ly[lx.index(PLANTED_FRAME)] == pytest.approx(lens_share, abs=1e-12)
-    assert all(v is None for f, v in zip(lx, ly) if f != PLANTED_FRAME)
+    assert [v for f, v in zip(lx, ly) if f in expect_lens] == pytest.approx(
+        [expect_lens[f] for f in lx if f in expect_lens], abs=1e-12)
+    assert all(v is None for f, v in zip(lx, ly) if f not in expect_lens)  # no channel: a gap
     assert any(name.startswith("τ_ρ") for name in traces) and "ρ_t" in traces
     text = browser.evaluate("document.body.innerText")
     assert "flushes from the ground-truth labels" in text
