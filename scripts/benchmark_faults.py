@@ -100,7 +100,7 @@ def kill_scenario(work: Path, data: Path, ref: Path, n_kills: int, rng: random.R
     assert res.returncode == 0, f"cohort not done after {commands} commands"
     assert chk.states == {"done"} and chk.n_jobs == 15, chk
     assert not chk.leftovers, chk.leftovers
-    assert not chk.ran_more_than_once and chk.n_ran == 15, chk
+    assert not chk.ran_more_than_once and chk.n_ran + len(chk.found_done) == 15, chk
     compared = _compare(ref, root, IDS)
     kinds: dict[str, int] = {}
     for k in done:

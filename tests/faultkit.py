@@ -151,6 +151,10 @@ class CohortCheck:
     ran_more_than_once: list[tuple[str, str, int]] = field(default_factory=list)
     retries: int = 0
     leftovers: list[Path] = field(default_factory=list)
+    # jobs done without a `ran` event but found complete (`unchanged`): killed after the work
+    # landed and before the ledger said so (e.g. an ingest whose store was renamed into place);
+    # the rerun finds the work done and does not redo it
+    found_done: list[tuple[str, str]] = field(default_factory=list)
 
 
 def check_cohort(root: Path) -> CohortCheck:
@@ -161,12 +165,15 @@ def check_cohort(root: Path) -> CohortCheck:
         states = [s for (s,) in db.execute("SELECT state FROM jobs")]
         ran = db.execute("SELECT seq_id, stage, COUNT(*) FROM events WHERE event='ran'"
                          " GROUP BY seq_id, stage").fetchall()
+        unchanged = db.execute("SELECT DISTINCT seq_id, stage FROM events"
+                               " WHERE event='unchanged'").fetchall()
         retries = db.execute("SELECT COUNT(*) FROM events WHERE event='retry'").fetchone()[0]
     finally:
         db.close()
     leftovers = [p for p in root.rglob("*") if ".part" in p.name or p.name.endswith(".held")]
+    did_run = {(r[0], r[1]) for r in ran}
     return CohortCheck(set(states), len(states), len(ran), [r for r in ran if r[2] != 1],
-                       retries, leftovers)
+                       retries, leftovers, [u for u in unchanged if u not in did_run])
 
 
 def temp_of(root: Path, name: str) -> bool:
