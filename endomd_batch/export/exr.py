@@ -2,9 +2,9 @@
 
 Channel "Y" (luminance: the name OpenEXR readers and OpenCV, which maps a lone Y channel to a
 grey image, both take for a single-channel picture) is the transient mask the tool stands
-behind, in [0, 1] (slam.system.TransientFrame.mask: α^t, and with lens evidence max(α^t, m_t)
-where the evidence calls the pixel lens artefact). With lens evidence on, a second channel
-"lens" holds the soft evidence m_t in [0, 1].
+behind, in [0, 1] (slam.system.TransientFrame.mask: α^t; with lens evidence on, m_t where the
+evidence calls the pixel lens artefact and 0 elsewhere). With lens evidence on, a second channel
+"lens" holds the soft evidence m_t in [0, 1]. OpenCV reads channel Y of such a file.
 """
 
 from __future__ import annotations

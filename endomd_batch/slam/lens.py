@@ -57,6 +57,7 @@ class LensFrame:
     valid: np.ndarray  # (H, W) bool: valid depth inside the scope's view
     pose: np.ndarray  # (4, 4) camera-to-world
     stats: PatchStats  # the texture's patch means and variances (computed once per frame)
+    smooth: np.ndarray  # (H, W) bool: the depth is smooth around the pixel (no depth edge)
 
 
 @dataclass(frozen=True)
@@ -172,11 +173,8 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
     # the lens artefact itself, or of the scene refracted by a drop). Only where the earlier
     # depth is smooth around the landing pixel: at a depth edge a pixel of pose error lands on
     # the far side.
-    k3 = np.ones((3, 3), np.uint8)
-    spread = cv2.dilate(prev.depth, k3) - cv2.erode(prev.depth, k3)
-    smooth = cv2.remap((spread <= s.occlusion_rel_tol * prev.depth).astype(np.uint8), map_x,
-                       map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                       borderValue=0).astype(bool)
+    smooth = cv2.remap(prev.smooth.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
     free_space = landed & smooth & (seen_depth - z_prev > tol)
     both_ok = warp_ok & prev.valid
     # a patch is only as good as its worst pixel: shrink the usable set by the patch radius
@@ -233,8 +231,12 @@ class LensEvidence:
     def frame(self, position: int, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
               pose: np.ndarray) -> LensFrame:
         tex = texture_image(rgb, self.s.highpass_sigma_px)
-        return LensFrame(position, tex, np.asarray(depth, np.float32), np.asarray(valid, bool),
-                         np.asarray(pose, np.float64), PatchStats.of(tex, self.s.patch_px))
+        depth = np.asarray(depth, np.float32)
+        k3 = np.ones((3, 3), np.uint8)
+        spread = cv2.dilate(depth, k3) - cv2.erode(depth, k3)
+        return LensFrame(position, tex, depth, np.asarray(valid, bool),
+                         np.asarray(pose, np.float64), PatchStats.of(tex, self.s.patch_px),
+                         spread <= self.s.occlusion_rel_tol * depth)
 
     def update(self, cur: LensFrame, reliable: bool) -> LensMaps:
         """Decay, add frame t's evidence (only when its pose is reliable), and keep the frame as

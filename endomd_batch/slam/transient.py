@@ -124,8 +124,9 @@ def init_transient_set(position: int, rgb: torch.Tensor, depth_mm: torch.Tensor,
     field had at its pixel, never below the small initial opacity.
 
     `lens` (H, W): the frame's lens evidence m_t. Up to `lens_evidence.transient_seed_share` of
-    the N_t are drawn on the pixels it calls lens artefact, each with opacity m_t there (or the
-    carried prior, whichever is larger); the rest are drawn as the paper samples.
+    the N_t are drawn on the pixels it calls lens artefact (sized for that region), the rest as
+    the paper samples; every Gaussian starts at the largest of the initial opacity, the carried
+    prior and m_t at its pixel.
     """
     n = settings.transient_per_frame
     le = settings.lens_evidence
