@@ -361,3 +361,21 @@ def test_a_missing_image_is_caught(browser, cohort):
     sub = _open(browser, (page_dir / "index.html").as_uri())
     assert any(w == 0 for src, _, w in sub["images"] if src == "rho.png")
     assert browser.errors() != []
+
+
+def test_a_damaged_output_fails_its_own_page_not_the_report(cohort, tmp_path):
+    """A truncated static_gaussians.ply (the 3D view reads it) must not stop the cohort's report:
+    that sequence's row and page say what is wrong, the other sequence's page is built."""
+    root = tmp_path / "out"
+    shutil.copytree(cohort["root"], root, ignore=shutil.ignore_patterns("report"))
+    bad, good = cohort["ids"][1], cohort["ids"][0]
+    ply = root / bad / "static_gaussians.ply"
+    ply.write_bytes(ply.read_bytes()[:200])
+    rep = subprocess.run([sys.executable, "-m", "endomd_batch", "report", str(root)],
+                         capture_output=True, text=True, env=ENV, timeout=300)
+    assert rep.returncode == 0, rep.stderr
+    index = (root / "report" / "index.html").read_text()
+    assert "static_gaussians.ply" in index and "report:" in index
+    page = (root / "report" / bad / "index.html").read_text()
+    assert "could not be built" in page and "static_gaussians.ply" in page
+    assert "What the colours mean" in (root / "report" / good / "index.html").read_text()

@@ -318,8 +318,6 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
         shutil.copyfile(output_root / "summary.csv", report / "summary.csv")
     thumbs = set()
     for d in dirs:
-        if make_plots:
-            sequence_plots(d, metrics=json.loads((d / METRICS_NAME).read_text()))
         page_dir = report / d.name
         page_dir.mkdir(parents=True, exist_ok=True)
         for v in VIEWS:
@@ -330,7 +328,15 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
                 thumbs.add(d.name)
             except EndoMDError as exc:  # a damaged mesh: say so in its row, report the rest
                 states.setdefault(d.name, SequenceState(d.name, True, f"thumbnails: {exc}"))
-        sequence_page(d, page_dir, states.get(d.name))
+        try:  # a damaged output (PLY, EXR, metrics) fails its own page, not the cohort's report
+            if make_plots:
+                sequence_plots(d, metrics=json.loads((d / METRICS_NAME).read_text()))
+            sequence_page(d, page_dir, states.get(d.name))
+        except (EndoMDError, json.JSONDecodeError) as exc:
+            state = states.setdefault(d.name, SequenceState(d.name, True, f"report: {exc}"))
+            write_text_atomic(page_dir / "index.html", _page(
+                f"{d.name} — endomd-batch", f"<h1>{html.escape(d.name)}</h1><p class=\"error\">"
+                f"This sequence's page could not be built: {html.escape(state.message)}</p>"))
     n_failed = sum(st.failed for st in states.values())
     body = (f"<h1>Cohort {html.escape(output_root.name)}: {len(rows)} sequences evaluated"
             + (f", {n_failed} failed" if n_failed else "") + "</h1>"
