@@ -3,6 +3,7 @@ scenes, edge cases, determinism, backend choice and the fallback when it cannot 
 
 import math
 import os
+import shutil
 import subprocess
 import sys
 
@@ -205,3 +206,22 @@ def test_failed_build_falls_back_to_torch_and_says_so_once(tmp_path):
     assert "BACKEND torch" in p.stdout
     lines = [ln for ln in p.stderr.splitlines() if "fused CPU rasterizer could not be built" in ln]
     assert len(lines) == 1, p.stderr[-2000:]
+
+
+def test_a_current_build_is_imported_without_rebuilding_and_a_stale_one_is_not(tmp_path):
+    """Run time imports set-up's build directly (no ninja, no lock a killed worker could leave
+    behind) only when it was built from today's source, flags and torch."""
+    from endomd_batch.splat import raster_cpp as rc
+
+    built = rc.kernel_dir()
+    d = tmp_path / "ext"
+    d.mkdir()
+    for name in (f"{rc.EXT_NAME}.so", rc.TAG_NAME):
+        shutil.copy(built / name, d / name)
+    mod = rc._import_built(d)
+    assert mod is not None and hasattr(mod, "bin_tiles") and hasattr(mod, "backward")
+    assert not (d / "lock").exists() and not (d / "build.ninja").exists()  # nothing was built
+    (d / rc.TAG_NAME).write_text("0" * 64)  # built from another source
+    assert rc._import_built(d) is None
+    (d / rc.TAG_NAME).unlink()  # a build of before the tag existed
+    assert rc._import_built(d) is None

@@ -8,22 +8,30 @@ If the extension cannot be built or loaded, `load_kernel()` says so once (a logg
 returns None, and `render.backend: auto` uses the PyTorch backend.
 
 Deterministic: a tile is processed whole by one thread and per-Gaussian gradients are summed in
-a fixed order (no float atomics), so results are bit-identical for any thread count.
+a fixed order (no float atomics), so one build gives bit-identical results for any thread count
+(builds with other flags, e.g. AVX2 against ENDOMD_KERNEL_PORTABLE, differ by rounding).
+
+At run time the module set-up built is imported directly when its tag (source, flags, torch)
+is current; only a missing or stale build goes through torch's build step.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.util
 import logging
 import os
 import shutil
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from endomd_batch.atomic import write_text_atomic
 from endomd_batch.splat.camera import Camera
 from endomd_batch.splat.project import Projected
 from endomd_batch.splat.settings import RenderSettings
@@ -78,22 +86,58 @@ def build_kernel(verbose: bool = False):
     if shutil.which("ninja") is None and shutil.which("ninja", path=bindir):
         os.environ["PATH"] = bindir + os.pathsep + path
     try:
-        return cpp_extension.load(name=EXT_NAME, sources=[str(SOURCE)], extra_cflags=cflags(),
-                                  build_directory=str(d), verbose=verbose)
+        mod = cpp_extension.load(name=EXT_NAME, sources=[str(SOURCE)], extra_cflags=cflags(),
+                                 build_directory=str(d), verbose=verbose)
     finally:
-        os.environ["PATH"] = path
+        if os.environ.get("PATH", "") != path:
+            os.environ["PATH"] = path
+    write_text_atomic(d / TAG_NAME, source_tag())
+    return mod
 
 
-@functools.lru_cache(maxsize=1)
-def load_kernel():
-    """The extension module, or None (said once) when it cannot be built or loaded here."""
+TAG_NAME = "endomd_source.sha256"  # beside the built module: what it was built from
+
+
+def source_tag() -> str:
+    """What a build depends on: the C++ source, the compiler flags and the torch version."""
+    h = hashlib.sha256(SOURCE.read_bytes())
+    h.update(" ".join(cflags()).encode())
+    h.update(torch.__version__.encode())
+    return h.hexdigest()
+
+
+def _import_built(d: Path):
+    """The module built by `build_kernel` into `d`, imported directly when it was built from
+    today's source, flags and torch; else None. This keeps torch's build step — ninja, and a
+    lock file that a worker killed inside it would leave behind for every later run to wait
+    on — off the run-time path: only set-up, or a stale build, compiles."""
+    so, tag = d / f"{EXT_NAME}.so", d / TAG_NAME
+    if not (so.is_file() and tag.is_file()) or tag.read_text().strip() != source_tag():
+        return None
+    spec = importlib.util.spec_from_file_location(EXT_NAME, so)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+_LOAD_LOCK = threading.Lock()  # one build at a time when threads render concurrently
+
+
+@functools.cache
+def _load_kernel_once():
     try:
-        return build_kernel()
+        return _import_built(kernel_dir()) or build_kernel()
     except Exception as exc:  # any build/load failure falls back to the reference backend
         msg = " ".join(str(exc).split())[-300:] or type(exc).__name__
         log.warning("render: the fused CPU rasterizer could not be built or loaded (%s); "
                     "using the PyTorch backend (run scripts/setup.sh to build it)", msg)
         return None
+
+
+def load_kernel():
+    """The extension module, or None (said once) when it cannot be built or loaded here."""
+    with _LOAD_LOCK:
+        return _load_kernel_once()
 
 
 def kernel_available() -> bool:
