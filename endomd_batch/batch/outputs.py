@@ -61,12 +61,17 @@ class Damage:
         return f"{self.path} {self.problem}"
 
 
-def file_sha256(path: Path) -> str:
-    """sha256 of a file, read in 1 MiB chunks (frame stores run to gigabytes)."""
-    h = hashlib.sha256()
+def update_from_file(h, path: Path) -> None:
+    """Feed a file's bytes to hash `h` in 1 MiB chunks (frame stores run to gigabytes)."""
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(CHUNK), b""):
             h.update(chunk)
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    update_from_file(h, path)
     return h.hexdigest()
 
 

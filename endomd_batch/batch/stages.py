@@ -25,7 +25,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from endomd_batch.batch.outputs import Damage, OutputRecord, describe, record, verify
+from endomd_batch.batch.outputs import (
+    Damage,
+    OutputRecord,
+    describe,
+    record,
+    update_from_file,
+    verify,
+)
 from endomd_batch.errors import EndoMDError, one_line
 
 STAGES = ("ingest", "match", "slam", "export", "evaluate")
@@ -111,9 +118,7 @@ def hash_files(paths: list[Path]) -> str:
         if not p.is_file():
             h.update(b"<missing>")
             continue
-        with open(p, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
+        update_from_file(h, p)
     return h.hexdigest()
 
 

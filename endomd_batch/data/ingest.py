@@ -186,7 +186,6 @@ def ingest_sequence(
         frames = frames.checked()
     poses_all = None if files.pose_path is None else c3vd.read_poses(files.pose_path)
     ids = select_frames(files, frames, None if poses_all is None else len(poses_all))
-    writable_file(store_path, "frame store", example="frames.h5")
     sequence_id = sequence_id or files.root.name
     if tags is None:
         sheet = find_summary_sheet(files.root.parent)
@@ -208,7 +207,8 @@ def ingest_sequence(
     if not force and store_path.is_file() and _store_fingerprint(store_path) == fingerprint:
         n = len(ids)
         return IngestResult(store_path, True, n, time.perf_counter() - t0)
-
+    # only a store that will be written needs a writable place (a current one is not touched)
+    writable_file(store_path, "frame store", example="frames.h5")
     content = hashlib.blake2b(digest_size=32)
     content.update(intr_path.read_bytes())
     if files.pose_path is not None:
