@@ -236,12 +236,15 @@ def _lens_section(seq_dir: Path, page_dir: Path, rows: list[dict], cfg: EndoMDCo
         if gt_dir is not None and (gt_dir / "labels.csv").is_file():
             labels = read_labels(gt_dir / "labels.csv")
     tl = lens_timeline(seq_dir, rows, cfg, labels)
+    # what the EXRs' Y channel holds: α^t, or with lens evidence on, the evidence's call
+    what = ("m_t, the lens evidence's call" if cfg.decomposition.lens_evidence.enabled
+            else "α^t")
     write_timeline_csv(tl, page_dir / "lens_timeline.csv")
     out = ["<h2>Lens timeline</h2>",
            _figure_html(timeline_figure(tl, f"{seq_dir.name}: where the view was dirty"),
                         "lens-timeline"),
            f'<p class="note">Top: share of the image the exported transient mask covers '
-           f"(α^t ≥ {tl.threshold:g}, transient/NNNN.exr)"
+           f"({what} ≥ {tl.threshold:g}, transient/NNNN.exr)"
            + ("; the lens channel's share alike" if tl.lens is not None else "")
            + ". Middle: ρ_t and τ_ρ. Bottom: the gate. Shaded: gate closed (red)"
            + ("; flushes from the ground-truth labels (blue)" if tl.flush is not None
@@ -251,8 +254,8 @@ def _lens_section(seq_dir: Path, page_dir: Path, rows: list[dict], cfg: EndoMDCo
                              page_dir / "lens_strip.png") if store is not None else []
     if shown:
         cap = ("Observed frames at the moments of most mask coverage (spread out: one long "
-               "event does not fill the strip), the transient mask tinted green (opacity 0.6·α^t, outlined where "
-               f"α^t ≥ {tl.threshold:g})" + ("; blue outline: lens evidence"
+               "event does not fill the strip), the exported mask tinted green (opacity 0.6 × the "
+               f"mask, {what}; outlined where it is ≥ {tl.threshold:g})" + ("; blue outline: lens evidence"
                                              if tl.lens is not None else "") + ".")
         out.append(f'<figure><img src="lens_strip.png" alt="{html.escape(cap)}">'
                    f'<figcaption class="note">{html.escape(cap)}</figcaption></figure>')
