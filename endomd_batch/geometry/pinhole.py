@@ -1,0 +1,51 @@
+"""The pinhole camera model, once: back-projection of pixels to camera-frame points and
+projection of camera-frame points to pixels (OpenCV convention: +x right, +y down, +z forward;
+pixel (u, v) has its centre at image coordinates (u, v), as with an OpenCV K matrix).
+
+The functions take and return numpy arrays or torch tensors alike (they use only arithmetic and
+`stack`), so every caller — the tracker and ICP in float64 numpy, densification and the renderer
+in torch, the lens evidence in float32 — evaluates the same expressions in the same order.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def _stack(parts: list[Any]) -> Any:
+    if isinstance(parts[0], torch.Tensor):
+        return torch.stack(parts, -1)
+    return np.stack(parts, -1)
+
+
+def rays(u: Any, v: Any, fx: float, fy: float, cx: float, cy: float) -> Any:
+    """(..., 3) ray through pixel (u, v) scaled to z = 1: ((u − cx)/fx, (v − cy)/fy, 1)."""
+    x = (u - cx) / fx
+    one = torch.ones_like(x) if isinstance(x, torch.Tensor) else np.ones_like(x)
+    return _stack([x, (v - cy) / fy, one])
+
+
+def backproject(u: Any, v: Any, z: Any, fx: float, fy: float, cx: float, cy: float) -> Any:
+    """(..., 3) camera-frame points of pixels (u, v) at z-depth z: ((u − cx)/fx·z, (v − cy)/fy·z, z).
+    Bit-identical to `rays(...) * z[..., None]` (the same operations in the same order)."""
+    return _stack([(u - cx) / fx * z, (v - cy) / fy * z, z])
+
+
+def project(x: Any, y: Any, z: Any, fx: float, fy: float, cx: float, cy: float) -> tuple[Any, Any]:
+    """Pixel coordinates (u, v) of camera-frame points (x, y, z): (fx·x/z + cx, fy·y/z + cy).
+    The caller guards z (points behind the camera project to meaningless pixels)."""
+    return fx * x / z + cx, fy * y / z + cy
+
+
+def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(v, u) integer pixel coordinates of an image, each (H, W) (np.mgrid order)."""
+    v, u = np.mgrid[0:height, 0:width]
+    return v, u
+
+
+def intrinsics_of(K: Any) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a 3×3 intrinsic matrix (array or tensor), as floats."""
+    return float(K[0][0]), float(K[1][1]), float(K[0][2]), float(K[1][2])
