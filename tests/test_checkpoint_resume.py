@@ -9,12 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from slamfactory import flush_store, interrupted_run, reference_run
 
 from endomd_batch.batch.checkpoints import CHECKPOINT_DIR
 from endomd_batch.batch.slam_stage import run_slam_stage
-from endomd_batch.config import IngestSettings, load_config
-from endomd_batch.data.ingest import ingest_sequence
-from endomd_batch.data.synth import SynthSpec, generate_sequence
+from endomd_batch.config import load_config
 from endomd_batch.export.exr import read_alpha_exr
 from endomd_batch.export.transient import RENDERS_NAME, read_transient_renders
 from endomd_batch.export.tum import read_tum
@@ -28,36 +27,21 @@ OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=auto",  # the
              "render.light_falloff_exponent=0.9", "render.light_cosine_exponent=0.45"]
 
 
-class Interrupt(Exception):
-    pass
-
-
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("ckpt")
-    generate_sequence(root, SynthSpec(name="s", frames=22, width=337, height=270, seed=5,
-                                      flush_count=1, flush_frames=5, drop_count=2,
-                                      debris_count=1))
-    ingest_sequence(root / "s", root / "frames.h5", IngestSettings(width_px=84, height_px=67))
-    return root / "frames.h5"
+    return flush_store(tmp_path_factory.mktemp("ckpt"), seed=5, frames=22, flush_frames=5,
+                       debris_count=1, width_px=84, height_px=67)
 
 
 @pytest.fixture(scope="module")
 def reference(store, tmp_path_factory):
-    torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("ref")
-    res = run_slam_stage(store, out, load_config(None, OVERRIDES))
-    assert res.resumed_from is None
+    assert reference_run(store, out, OVERRIDES).resumed_from is None
     return out
 
 
 def _interrupted_run(store: Path, out: Path, stop_after: int):
-    def progress(done, total, log):
-        if done == stop_after:
-            raise Interrupt
-
-    with pytest.raises(Interrupt):
-        run_slam_stage(store, out, load_config(None, OVERRIDES), progress=progress)
+    interrupted_run(store, out, OVERRIDES, stop_after)
 
 
 def _assert_same_outputs(a: Path, b: Path) -> None:
@@ -122,7 +106,7 @@ def test_no_pickle_in_checkpoints(store, tmp_path, one_torch_thread):
     _interrupted_run(store, out, stop_after=5)
     blob = torch.load(out / CHECKPOINT_DIR / "000004.pt", weights_only=True)
     assert blob["header"]["n_processed"] == 4
-    assert len(blob["state"]["poses"]) == 4
+    assert len(blob["state"]["loop"]["poses"]) == 4
 
 
 def test_a_sigkilled_slam_command_resumes_to_the_same_result(store, reference, tmp_path):

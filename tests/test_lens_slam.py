@@ -8,11 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from slamfactory import Interrupt, flush_store, reference_run
 
 from endomd_batch.batch.slam_stage import run_slam_stage
-from endomd_batch.config import IngestSettings, load_config
-from endomd_batch.data.ingest import ingest_sequence
-from endomd_batch.data.synth import SynthSpec, generate_sequence
+from endomd_batch.config import load_config
 from endomd_batch.export.exr import read_exr_channels
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.splat.ply import read_ply
@@ -23,25 +22,16 @@ OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=torch",
              "checkpoint.every_frames=4", "decomposition.lens_evidence.enabled=true"]
 
 
-class Interrupt(Exception):
-    pass
-
-
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("lens")
-    generate_sequence(root, SynthSpec(name="s", frames=24, width=337, height=270, seed=11,
-                                      flush_count=1, flush_frames=4, drop_count=2,
-                                      debris_count=2))
-    ingest_sequence(root / "s", root / "frames.h5", IngestSettings(width_px=112, height_px=90))
-    return root / "frames.h5"
+    return flush_store(tmp_path_factory.mktemp("lens"), seed=11, frames=24, flush_frames=4,
+                       debris_count=2, width_px=112, height_px=90)
 
 
 @pytest.fixture(scope="module")
 def reference(store, tmp_path_factory):
-    torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("ref")
-    run_slam_stage(store, out, load_config(None, OVERRIDES))
+    reference_run(store, out, OVERRIDES)
     return out
 
 

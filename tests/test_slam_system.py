@@ -12,9 +12,10 @@ from endomd_batch.data.framestore import FrameStore
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.evaluate.trajectory import position_errors_mm
-from endomd_batch.export.frames_csv import COLUMNS, read_frames_csv
+from endomd_batch.export.frames_csv import COLUMNS, MAP_COLUMNS, read_frames_csv
 from endomd_batch.export.tum import read_tum
 from endomd_batch.matching.dis import DISMatcher
+from endomd_batch.slam.gate import gate
 from endomd_batch.slam.system import FramePath, SlamSystem
 from endomd_batch.splat.ply import read_ply
 
@@ -70,6 +71,54 @@ def test_static_map_is_bit_identical_across_gated_out_frames(memory_run):
         assert torch.equal(v, snaps[b][k]), k
 
 
+def test_a_gate_closed_frame_logs_the_track_the_gate_rejected(memory_run):
+    """ρ and N_valid of a lost frame are those of the track the gate turned down (the reference
+    track, or the best relocalization hypothesis), not of the step against the previous
+    frame: a row never reads gate 0 with figures that pass the gate."""
+    res, _, _, (a, b) = memory_run
+    settings = load_config(None, OVERRIDES).gate
+    lost = [lg for lg in res.logs if not lg.gate]
+    assert len(lost) >= b - a
+    for lg in lost:
+        assert lg.path is FramePath.LOST
+        assert not gate(lg.rho, lg.n_valid, settings), (lg.frame, lg.rho, lg.n_valid)
+    for lg in res.logs:
+        if lg.gate:
+            assert lg.path is FramePath.INIT or gate(lg.rho, lg.n_valid, settings)
+
+
+def test_frames_log_the_mapping_statistics(memory_run):
+    res, _, _, (a, b) = memory_run
+    n = 0
+    for lg in res.logs:
+        # every frame fits something (static + transient, or its transient set alone)
+        assert None not in (lg.map_added, lg.map_pruned, lg.map_recycled, lg.map_loss)
+        assert lg.n_static == n + lg.map_added - lg.map_pruned, lg.frame
+        if not lg.mapped:  # the static map is frozen on gated-out frames
+            assert lg.map_added == lg.map_pruned == 0
+        assert np.isfinite(lg.map_loss) and lg.map_loss > 0
+        n = lg.n_static
+    assert res.logs[0].map_added == res.logs[0].n_static > 0
+    assert sum(lg.map_recycled for lg in res.logs) > 0
+
+
+def test_nothing_draws_from_torchs_global_generator(flush_store):
+    """The run's randomness is its own numpy generator: reseeding torch's global generator
+    after the system is built changes nothing."""
+    path, _ = flush_store
+    runs = []
+    with FrameStore(path) as s:
+        for seed in (1, 2):
+            sysm = _system(s)
+            torch.manual_seed(seed)
+            for pos in range(8):
+                sysm.process(s.frame(pos))
+            runs.append((sysm.result().poses, sysm.mapper.field.params))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    for k, v in runs[0][1].items():
+        assert torch.equal(v, runs[1][1][k]), k
+
+
 def test_without_memory_every_frame_is_tracked_and_mapped(flush_store):
     path, _ = flush_store
     with FrameStore(path) as s:
@@ -91,7 +140,12 @@ def test_stage_writes_the_contract_and_reruns_from_the_cache_identically(flush_s
     with FrameStore(store) as s:
         assert ts.tolist() == s.frame_index.tolist()
     rows = read_frames_csv(tmp_path / "out" / "frames.csv")
-    assert tuple(rows[0].keys()) == COLUMNS and len(rows) == len(ts)
+    assert tuple(rows[0].keys()) == COLUMNS + MAP_COLUMNS and len(rows) == len(ts)
+    # the mapping statistics account for the static map's size, row by row
+    n = 0
+    for r in rows:
+        assert int(r["n_static"]) == n + int(r["map_added"]) - int(r["map_pruned"])
+        n = int(r["n_static"])
     assert {r["path"] for r in rows} >= {"init", "tracked", "lost"}
     g = read_ply(tmp_path / "out" / "static_gaussians.ply")
     assert len(g.means) == first.n_static > 300

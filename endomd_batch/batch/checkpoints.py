@@ -23,7 +23,7 @@ from endomd_batch.config import EndoMDConfig
 from endomd_batch.faults import fault_point
 
 CHECKPOINT_DIR = "checkpoints"
-SCHEMA = 1
+SCHEMA = 2  # 2: the SLAM loop state as slam/loop_state.py encodes it
 def result_config_hash(cfg: EndoMDConfig) -> str:
     return slam_config_hash(cfg.model_dump(mode="json"))
 

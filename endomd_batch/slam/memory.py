@@ -38,10 +38,6 @@ class KeyframeBank:
     def __iter__(self):
         return iter(self._kfs)
 
-    @property
-    def latest(self) -> Keyframe | None:
-        return self._kfs[-1] if self._kfs else None
-
     def restore(self, keyframes: list[Keyframe], evicted: int) -> None:
         """Refill the bank as a checkpoint left it (oldest first), without evicting."""
         if len(keyframes) > self.max_size:
@@ -65,9 +61,9 @@ class KeyframeBank:
         del self._kfs[victim]
         self.evicted += 1
 
-    def retrieve(self, descriptor: np.ndarray, k: int, exclude: set[int] = frozenset()) -> list[Keyframe]:
+    def retrieve(self, descriptor: np.ndarray, k: int) -> list[Keyframe]:
         """Up to k keyframes ranked by descriptor cosine similarity (ties: newest first)."""
-        pool = [kf for kf in self._kfs if kf.position not in exclude]
+        pool = self._kfs
         if not pool:
             return []
         D = np.stack([kf.descriptor for kf in pool]).astype(np.float64)

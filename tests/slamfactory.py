@@ -1,0 +1,45 @@
+"""Synthetic flush sequences for SLAM-stage tests, and interrupted runs of the stage on them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from endomd_batch.batch.slam_stage import SlamStageResult, run_slam_stage
+from endomd_batch.config import IngestSettings, load_config
+from endomd_batch.data.ingest import ingest_sequence
+from endomd_batch.data.synth import SynthSpec, generate_sequence
+
+
+class Interrupt(Exception):
+    """Raised from a progress callback to stop a run midway (as a crash would)."""
+
+
+def flush_store(root: Path, *, seed: int, frames: int, flush_frames: int, debris_count: int,
+                width_px: int, height_px: int) -> Path:
+    """A synthetic colon sequence with one flush and two lens drops, ingested at width_px ×
+    height_px; returns the frame store's path."""
+    generate_sequence(root, SynthSpec(name="s", frames=frames, width=337, height=270, seed=seed,
+                                      flush_count=1, flush_frames=flush_frames, drop_count=2,
+                                      debris_count=debris_count))
+    ingest_sequence(root / "s", root / "frames.h5",
+                    IngestSettings(width_px=width_px, height_px=height_px))
+    return root / "frames.h5"
+
+
+def reference_run(store: Path, out: Path, overrides: list[str]) -> SlamStageResult:
+    """An uninterrupted run on one torch thread (what resumed runs are compared with)."""
+    torch.set_num_threads(1)
+    return run_slam_stage(store, out, load_config(None, overrides))
+
+
+def interrupted_run(store: Path, out: Path, overrides: list[str], stop_after: int) -> None:
+    """A run stopped once `stop_after` frames are done (its checkpoints stay behind)."""
+    def progress(done, total, log):
+        if done == stop_after:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        run_slam_stage(store, out, load_config(None, overrides), progress=progress)
