@@ -8,7 +8,7 @@ import torch
 
 from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import IngestSettings, load_config
-from endomd_batch.data.framestore import FrameStore
+from endomd_batch.data.framestore import Frame, FrameStore
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.evaluate.trajectory import position_errors_mm
@@ -71,20 +71,45 @@ def test_static_map_is_bit_identical_across_gated_out_frames(memory_run):
         assert torch.equal(v, snaps[b][k]), k
 
 
-def test_a_gate_closed_frame_logs_the_track_the_gate_rejected(memory_run):
+CUT_GATE = ["gate.min_match_fraction=0.3"]
+
+
+@pytest.fixture(scope="module")
+def cut_run(flush_store, tmp_path_factory):
+    """A cut in the video: five frames of one colon, then six of another (nothing in memory or
+    in the map matches them), so the loop stays lost until the new frames re-anchor. τ_ρ is
+    raised from 0.15: the other colon's texture relocalizes at ρ ≈ 0.19 against this one's."""
+    path, _ = flush_store
+    root = tmp_path_factory.mktemp("cut")
+    generate_sequence(root, SynthSpec(name="t", frames=6, width=337, height=270, seed=23,
+                                      flush_count=0, drop_count=0, debris_count=0))
+    ingest_sequence(root / "t", root / "frames.h5", IngestSettings(width_px=100, height_px=80))
+    with FrameStore(path) as a, FrameStore(root / "frames.h5") as b:
+        np.testing.assert_allclose(a.K, b.K)
+        frames = [a.frame(p) for p in range(5)] + [b.frame(p) for p in range(6)]
+        sysm = _system(a, *CUT_GATE)
+    for pos, f in enumerate(frames):
+        sysm.process(Frame(pos, pos, f.rgb, f.depth, f.valid))
+    return sysm.result().logs
+
+
+def test_a_gate_closed_frame_logs_the_track_the_gate_rejected(cut_run):
     """ρ and N_valid of a lost frame are those of the track the gate turned down (the reference
-    track, or the best relocalization hypothesis), not of the step against the previous
-    frame: a row never reads gate 0 with figures that pass the gate."""
-    res, _, _, (a, b) = memory_run
-    settings = load_config(None, OVERRIDES).gate
-    lost = [lg for lg in res.logs if not lg.gate]
-    assert len(lost) >= b - a
-    for lg in lost:
-        assert lg.path is FramePath.LOST
-        assert not gate(lg.rho, lg.n_valid, settings), (lg.frame, lg.rho, lg.n_valid)
-    for lg in res.logs:
-        if lg.gate:
-            assert lg.path is FramePath.INIT or gate(lg.rho, lg.n_valid, settings)
+    track, or the best relocalization hypothesis), not of the step against the previous frame,
+    which passes the gate while the new frames chain up: a row never reads gate 0 with figures
+    that pass the gate."""
+    paths = [lg.path for lg in cut_run]
+    assert paths[:5] == [FramePath.INIT] + [FramePath.TRACKED] * 4
+    # lost from the cut until the chain of new frames is long enough to re-anchor on: the
+    # frames before the re-anchoring one tracked reliably against their predecessors
+    k = paths.index(FramePath.REANCHORED)
+    assert k >= 8 and paths[5:k] == [FramePath.LOST] * (k - 5)
+    settings = load_config(None, OVERRIDES + CUT_GATE).gate
+    for lg in cut_run:
+        if not lg.gate:
+            assert not gate(lg.rho, lg.n_valid, settings), (lg.frame, lg.rho, lg.n_valid)
+        else:
+            assert lg.path is FramePath.INIT or gate(lg.rho, lg.n_valid, settings), lg.frame
 
 
 def test_frames_log_the_mapping_statistics(memory_run):
