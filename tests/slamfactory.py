@@ -32,7 +32,27 @@ def flush_store(root: Path, *, seed: int, frames: int, flush_frames: int, debris
 def reference_run(store: Path, out: Path, overrides: list[str]) -> SlamStageResult:
     """An uninterrupted run on one torch thread (what resumed runs are compared with)."""
     torch.set_num_threads(1)
-    return run_slam_stage(store, out, load_config(None, overrides))
+    res = run_slam_stage(store, out, load_config(None, overrides))
+    assert res.resumed_from is None
+    return res
+
+
+def store_fixture(name: str, **spec):
+    """A module-scoped fixture: the frame store of `flush_store(**spec)`."""
+    @pytest.fixture(scope="module")
+    def store(tmp_path_factory) -> Path:
+        return flush_store(tmp_path_factory.mktemp(name), **spec)
+    return store
+
+
+def reference_fixture(overrides: list[str]):
+    """A module-scoped fixture: the output folder of a reference run on the `store` fixture."""
+    @pytest.fixture(scope="module")
+    def reference(store, tmp_path_factory) -> Path:
+        out = tmp_path_factory.mktemp("ref")
+        reference_run(store, out, overrides)
+        return out
+    return reference
 
 
 def interrupted_run(store: Path, out: Path, overrides: list[str], stop_after: int) -> None:

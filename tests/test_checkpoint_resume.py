@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from slamfactory import flush_store, interrupted_run, reference_run
+from slamfactory import interrupted_run, reference_fixture, store_fixture
 
 from endomd_batch.batch.checkpoints import CHECKPOINT_DIR
 from endomd_batch.batch.slam_stage import run_slam_stage
@@ -27,17 +27,9 @@ OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=auto",  # the
              "render.light_falloff_exponent=0.9", "render.light_cosine_exponent=0.45"]
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
-    return flush_store(tmp_path_factory.mktemp("ckpt"), seed=5, frames=22, flush_frames=5,
-                       debris_count=1, width_px=84, height_px=67)
-
-
-@pytest.fixture(scope="module")
-def reference(store, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ref")
-    assert reference_run(store, out, OVERRIDES).resumed_from is None
-    return out
+store = store_fixture("ckpt", seed=5, frames=22, flush_frames=5, debris_count=1, width_px=84,
+                      height_px=67)
+reference = reference_fixture(OVERRIDES)
 
 
 def _interrupted_run(store: Path, out: Path, stop_after: int):

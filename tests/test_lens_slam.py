@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import filecmp
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from slamfactory import Interrupt, flush_store, reference_run
+from slamfactory import Interrupt, reference_fixture, store_fixture
 
 from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import load_config
@@ -22,17 +21,9 @@ OVERRIDES = ["device=cpu", "mapping.iterations=3", "render.backend=torch",
              "checkpoint.every_frames=4", "decomposition.lens_evidence.enabled=true"]
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
-    return flush_store(tmp_path_factory.mktemp("lens"), seed=11, frames=24, flush_frames=4,
-                       debris_count=2, width_px=112, height_px=90)
-
-
-@pytest.fixture(scope="module")
-def reference(store, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ref")
-    reference_run(store, out, OVERRIDES)
-    return out
+store = store_fixture("lens", seed=11, frames=24, flush_frames=4, debris_count=2, width_px=112,
+                      height_px=90)
+reference = reference_fixture(OVERRIDES)
 
 
 def test_outputs_carry_the_evidence(reference):
