@@ -1,4 +1,5 @@
-"""The loop's mutable state in one dataclass, and its checkpoint form.
+"""The loop's mutable state in one dataclass, its checkpoint form, and the `Outcome` of one
+frame that the loop commits to it.
 
 Every field of `LoopState` names the codec that writes it as tensors and plain values (no pickle
 on load: torch.load(weights_only=True)) and reads it back; `encode_state` and `decode_state`
@@ -21,16 +22,27 @@ import torch
 
 from endomd_batch.data.framestore import Frame
 from endomd_batch.matching.base import MatchImage
-from endomd_batch.slam.frame_log import FrameLog, log_from_state, log_state
+from endomd_batch.slam.frame_log import FrameLog, FramePath, log_from_state, log_state
 from endomd_batch.slam.mapper import MapView
 from endomd_batch.slam.memory import Keyframe, KeyframeBank
-from endomd_batch.slam.tracker import DepthView
+from endomd_batch.slam.tracker import DepthView, TrackResult
 
 
 class Mode(Enum):
     INIT = "init"  # no frame yet: the first one becomes the first keyframe
     TRACKING = "tracking"  # tracking against the reference keyframe
     LOST = "lost"  # the static map is frozen; the pose follows the motion prior
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a mode's handler decided for one frame (applied by `SlamSystem._commit`)."""
+
+    pose: np.ndarray  # camera-to-world
+    path: FramePath
+    track: TrackResult | None  # the track that decided it (see FrameLog); None: no track
+    reliable: bool
+    chain: list[tuple[int, np.ndarray]] | None = None  # the chain after it (None: unchanged)
 
 
 class Restore:

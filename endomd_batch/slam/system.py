@@ -7,9 +7,11 @@ then the lens evidence is updated, the frame is mapped, its transient render han
 row logged.
 
 INIT      the first frame is the first keyframe, at the identity.
-TRACKING  match against the reference keyframe, solve T_tk (Eq. 1–2: `SlamSystem._track`, with
-          the mask `_tracking_mask`), gate (Eq. 3: slam/gate.py `gate`). Gate open → accept,
-          keyframe policy. Gate closed → recover now (below); failing that → LOST.
+TRACKING  match against the reference keyframe (`_track`), weight the matches by the previous
+          frame's transient mask (Eq. 1: slam/tracker.py `transient_weights`, the mask from
+          `_tracking_mask`), solve T_tk (Eq. 2: slam/tracker.py `track`), gate (Eq. 3:
+          slam/gate.py `gate`). Gate open → accept, keyframe policy. Gate closed → recover now
+          (below); failing that → LOST.
 LOST      the static map is frozen; the pose follows a constant-velocity motion prior
           (slam/motion.py). Recovery: relocalize (Eq. 4: slam/relocalize.py `choose`) over up to
           |C_t| keyframes retrieved by global descriptor, plus a view rendered from the static
@@ -34,7 +36,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -54,7 +55,14 @@ from endomd_batch.slam.frame_log import (
 )
 from endomd_batch.slam.gate import gate, maps_static
 from endomd_batch.slam.lens import LensEvidence, LensMaps
-from endomd_batch.slam.loop_state import LoopState, Mode, Restore, decode_state, encode_state
+from endomd_batch.slam.loop_state import (
+    LoopState,
+    Mode,
+    Outcome,
+    Restore,
+    decode_state,
+    encode_state,
+)
 from endomd_batch.slam.mapper import MapStats, MapView, StaticMapper
 from endomd_batch.slam.memory import Keyframe, KeyframeBank
 from endomd_batch.slam.motion import interpolate, map_search_path, mean_velocity, prior_step
@@ -77,17 +85,6 @@ class MatcherLike(Protocol):
     def match(self, ref: MatchImage, cur: MatchImage) -> Matches: ...
 
     def descriptor(self, img: MatchImage) -> np.ndarray: ...
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """What a mode's handler decided for one frame (applied by `SlamSystem._commit`)."""
-
-    pose: np.ndarray  # camera-to-world
-    path: FramePath
-    track: TrackResult | None  # the track that decided it (see FrameLog); None: no track
-    reliable: bool
-    chain: list[tuple[int, np.ndarray]] | None = None  # the chain after it (None: unchanged)
 
 
 class SlamSystem:
@@ -126,19 +123,11 @@ class SlamSystem:
         self._synchronize()  # relocalization renders run asynchronously
         track_ms = (time.perf_counter() - t0) * 1000.0
         mapped = maps_static(outcome.reliable, self.cfg.memory.enabled)
-        lens, map_ms = None, 0.0
-        if self.lens is not None:  # evidence from the frame's own pose, only when reliable;
-            t_lens = time.perf_counter()  # its time counts as mapping's (map_ms)
-            lens = self.lens.update(self.lens.frame(f.position, f.rgb, f.depth, f.valid,
-                                                    outcome.pose), reliable=outcome.reliable)
-            map_ms = (time.perf_counter() - t_lens) * 1000.0
-        stats = None
-        if mapped or self.mapper.decomposition:
-            stats, ms = self._map(f, outcome.pose, is_kf, static=mapped, lens=lens)
-            map_ms += ms
+        lens, lens_ms = self._update_lens(f, outcome)
+        stats, map_ms = self._map(f, outcome.pose, is_kf, static=mapped, lens=lens)
         fraction = self._transient_out(f, lens)
         self.state.prev = (img, dv)
-        log = self._log(f, outcome, is_kf, mapped, (track_ms, map_ms), stats, fraction,
+        log = self._log(f, outcome, is_kf, mapped, (track_ms, lens_ms + map_ms), stats, fraction,
                         None if lens is None else float(lens.lens_mask.mean()))
         self.state.logs.append(log)
         return log
@@ -299,10 +288,23 @@ class SlamSystem:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
+    def _update_lens(self, f: Frame, o: Outcome) -> tuple[LensMaps | None, float]:
+        """Lens evidence from the frame's own pose, updated only when it is reliable; returns
+        the maps (None: evidence off) and ms (counted as mapping's: map_ms)."""
+        if self.lens is None:
+            return None, 0.0
+        t0 = time.perf_counter()
+        lens = self.lens.update(self.lens.frame(f.position, f.rgb, f.depth, f.valid, o.pose),
+                                reliable=o.reliable)
+        return lens, (time.perf_counter() - t0) * 1000.0
+
     def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool, static: bool,
-             lens: LensMaps | None) -> tuple[MapStats, float]:
+             lens: LensMaps | None) -> tuple[MapStats | None, float]:
         """Map the frame (static + its transient set) or, when `static` is False, fit only its
-        transient set. Returns the mapper's statistics and ms."""
+        transient set (nothing without the transient field). Returns the mapper's statistics
+        (None: nothing fitted) and ms."""
+        if not static and not self.mapper.decomposition:
+            return None, 0.0
         t0 = time.perf_counter()
         view = MapView.from_numpy(f.rgb, f.depth, f.valid, pose, self.device, f.position)
         if lens is not None:
