@@ -16,8 +16,10 @@ COLUMNS = ("frame", "gate", "rho", "n_valid", "relocalized", "keyframe", "track_
 LENS_COLUMN = "lens_fraction"  # share of pixels called lens artefact; only with lens evidence
 
 # the mapper's statistics per frame, last (after the lens column when there is one): static
-# Gaussians densified from the frame and pruned after it, transient slots recycled while
-# fitting it, and Eq. 7's loss at the last step; empty where nothing was fitted
+# Gaussians densified from the frame and removed while mapping it (pruning, and with lens
+# evidence the first-sight clean-up), so n_static = previous n_static + added − pruned;
+# transient slots recycled while fitting it; Eq. 7's loss at the last step. Empty where
+# nothing was fitted
 MAP_COLUMNS = ("map_added", "map_pruned", "map_recycled", "map_loss")
 
 

@@ -51,7 +51,7 @@ class FrameLog:
     transient_fraction: float | None = None  # share of pixels with α^t > 0.5 (None: no field)
     lens_fraction: float | None = None  # share of pixels called lens artefact (None: no evidence)
     map_added: int | None = None  # static Gaussians densified from the frame
-    map_pruned: int | None = None  # static Gaussians pruned after it
+    map_pruned: int | None = None  # static Gaussians removed: pruning, lens clean-up
     map_recycled: int | None = None  # transient slots recycled while fitting it
     map_loss: float | None = None  # Eq. 7 at the last mapping step (NaN: no step ran)
 

@@ -34,6 +34,7 @@ while their frame is in the mapping window.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from typing import Protocol
@@ -310,11 +311,12 @@ class SlamSystem:
         if lens is not None:
             view.with_lens(lens.lens, lens.untrusted)
         if static:
-            if lens is not None:
-                self.mapper.forget_lens_pixels(
-                    lens.lens_mask, self.lens.last_scene, f.position,
-                    self.cfg.decomposition.lens_evidence.provisional_window_frames)
+            forgotten = 0 if lens is None else self.mapper.forget_lens_pixels(
+                lens.lens_mask, self.lens.last_scene, f.position,
+                self.cfg.decomposition.lens_evidence.provisional_window_frames)
             stats = self.mapper.map_frame(view, list(self.state.window))
+            # removed while mapping the frame: the first-sight clean-up counts as pruning
+            stats = dataclasses.replace(stats, pruned=stats.pruned + forgotten)
             if is_keyframe and self.cfg.mapping.window_keyframes > 0:
                 self.state.window.append(view)
         else:
