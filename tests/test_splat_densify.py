@@ -12,12 +12,9 @@ from endomd_batch.splat import (
     FieldSettings,
     GaussianField,
     PruneSettings,
-    densify_from_frame,
-    densify_mask,
-    prune,
-    prune_mask,
     render,
 )
+from endomd_batch.splat.densify import densify_from_frame, densify_mask, prune, prune_mask
 
 F64 = torch.float64
 

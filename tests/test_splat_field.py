@@ -4,9 +4,8 @@ import pytest
 import torch
 
 from endomd_batch.errors import InputError
-from endomd_batch.splat import (
-    FieldSettings,
-    GaussianField,
+from endomd_batch.splat import FieldSettings, GaussianField
+from endomd_batch.splat.field import (
     add_gaussians,
     duplicate_gaussians,
     keep_gaussians,
@@ -51,6 +50,15 @@ def _steps(field, target, k):
         field.step()
 
 
+def _trained(n, isotropic, n_target, seed, steps):
+    """A field of n Gaussians after `steps` Adam steps toward a seeded target (moments non-zero)."""
+    s = FieldSettings(isotropic=isotropic)
+    field = GaussianField(_params(n, isotropic), s)
+    target = _params(n_target, isotropic, seed=seed)
+    _steps(field, target, steps)
+    return s, field, target
+
+
 def _fresh_like(field, settings):
     """A new field with the same parameters and explicitly copied Adam moments and step."""
     fresh = GaussianField({k: v.detach().clone() for k, v in field.params.items()}, settings)
@@ -78,10 +86,7 @@ def _assert_same_step(field, settings, target):
 
 @pytest.mark.parametrize("isotropic", [True, False])
 def test_remove_keeps_moments_aligned(isotropic):
-    s = FieldSettings(isotropic=isotropic)
-    field = GaussianField(_params(10, isotropic), s)
-    target = _params(20, isotropic, seed=1)
-    _steps(field, target, 3)
+    s, field, target = _trained(10, isotropic, 20, 1, 3)
     mask = torch.tensor([True, False] * 5)
     before = {n: field.optimizer.state[p]["exp_avg"].clone() for n, p in field.params.items()}
     remove_gaussians(field, mask)
@@ -94,10 +99,7 @@ def test_remove_keeps_moments_aligned(isotropic):
 
 
 def test_a_step_after_removal_equals_a_step_on_the_kept_rows():
-    s = FieldSettings(isotropic=False)
-    field = GaussianField(_params(8, False), s)
-    target = _params(8, False, seed=2)
-    _steps(field, target, 2)
+    s, field, target = _trained(8, False, 8, 2, 2)
     keep = torch.tensor([True, True, False, True, False, True, True, False])
     # reference: slice everything by hand, build a fresh field with those moments
     ref = GaussianField({k: v.detach()[keep] for k, v in field.params.items()}, s)
@@ -116,10 +118,7 @@ def test_a_step_after_removal_equals_a_step_on_the_kept_rows():
 
 @pytest.mark.parametrize("isotropic", [True, False])
 def test_add_and_duplicate_start_new_rows_with_zero_moments(isotropic):
-    s = FieldSettings(isotropic=isotropic)
-    field = GaussianField(_params(6, isotropic), s)
-    target = _params(20, isotropic, seed=3)
-    _steps(field, target, 2)
+    s, field, target = _trained(6, isotropic, 20, 3, 2)
     old = {n: field.optimizer.state[p]["exp_avg_sq"].clone() for n, p in field.params.items()}
     add_gaussians(field, _params(3, isotropic, seed=4))
     duplicate_gaussians(field, torch.tensor([False, True, False, False, True, False] + [False] * 3))
@@ -153,10 +152,7 @@ def test_reset_rows_and_opacities_zero_their_moments():
 
 
 def test_state_dict_round_trip_continues_bit_for_bit():
-    s = FieldSettings(isotropic=False)
-    a = GaussianField(_params(7, False), s)
-    target = _params(7, False, seed=6)
-    _steps(a, target, 3)
+    s, a, target = _trained(7, False, 7, 6, 3)
     b = GaussianField.from_state_dict(a.state_dict(), s)
     _steps(a, target, 2)
     _steps(b, target, 2)

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -15,7 +16,7 @@ from endomd_batch.splat import (
     render,
     render_field,
 )
-from endomd_batch.splat.render import resolve_backend
+from endomd_batch.splat.render import composite, resolve_backend
 from endomd_batch.splat.testing import colon_camera, random_gaussians
 
 F64 = torch.float64
@@ -39,9 +40,25 @@ def test_two_fields_composite_exactly_as_eq6():
     expect = t.rgb + (1.0 - t.alpha).unsqueeze(-1) * s.rgb
     assert torch.equal(r.rgb, expect)
     assert torch.equal(r.depth, s.depth) and torch.equal(r.alpha, s.alpha)
-    assert torch.equal(r.transient_alpha, t.alpha) and torch.equal(r.static_rgb, s.rgb)
+    assert torch.equal(r.transient.alpha, t.alpha) and torch.equal(r.static_rgb, s.rgb)
     # the transient overlays regardless of depth: it is not depth-sorted with the static field
-    assert float((r.transient_alpha > 0.5).float().mean()) > 0.02
+    assert float((r.transient.alpha > 0.5).float().mean()) > 0.02
+
+
+def test_one_composite_for_tensors_and_arrays_bit_for_bit():
+    """The evaluation rebuilds Eq. 6 from exported numpy renders: the one `composite` must give
+    the renderer's float32 bits on arrays too (same operations, same order)."""
+    cam, static = _scene(21)
+    _, transient = _scene(22, n=60)
+    s32 = Gaussians(*(t.float() for t in (static.means, static.log_scales,
+                                          static.logit_opacities, static.colors)))
+    t32 = Gaussians(*(t.float() for t in (transient.means, transient.log_scales,
+                                          transient.logit_opacities, transient.colors)))
+    r = render([s32, t32], cam, EYE.float())
+    arrays = composite(r.static_rgb.numpy(), r.transient.rgb.numpy(), r.transient.alpha.numpy())
+    assert arrays.dtype == np.float32
+    assert np.array_equal(arrays, r.rgb.numpy())
+    assert torch.equal(composite(r.static_rgb, r.transient.rgb, r.transient.alpha), r.rgb)
 
 
 def test_composite_gradients_reach_both_fields_and_the_pose():
@@ -53,7 +70,7 @@ def test_composite_gradients_reach_both_fields_and_the_pose():
                                     transient.logit_opacities, transient.colors)
     pose = torch.eye(4, dtype=F64, requires_grad=True)
     r = render((sf, tf), cam, pose)
-    loss = r.rgb.sum() + r.depth.sum() + r.alpha.sum() + r.transient_alpha.sum()
+    loss = r.rgb.sum() + r.depth.sum() + r.alpha.sum() + r.transient.alpha.sum()
     loss.backward()
     for f in (sf, tf):
         for p in f.params.values():

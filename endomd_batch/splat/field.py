@@ -129,29 +129,13 @@ class GaussianField:
     def __len__(self) -> int:
         return self.params["means"].shape[0]
 
-    @property
-    def means(self) -> torch.Tensor:
-        return self.params["means"]
-
-    @property
-    def log_scales(self) -> torch.Tensor:
-        return self.params["log_scales"]
-
-    @property
-    def quats(self) -> torch.Tensor | None:
-        return self.params.get("quats")
-
-    @property
-    def normals(self) -> torch.Tensor | None:
-        return self.params.get("normals")
-
-    @property
-    def logit_opacities(self) -> torch.Tensor:
-        return self.params["logit_opacities"]
-
-    @property
-    def colors(self) -> torch.Tensor:
-        return self.params["colors"]
+    # the parameter tensors by name (views of `params`, still attached to autograd)
+    means = property(lambda self: self.params["means"])
+    log_scales = property(lambda self: self.params["log_scales"])
+    logit_opacities = property(lambda self: self.params["logit_opacities"])
+    colors = property(lambda self: self.params["colors"])
+    quats = property(lambda self: self.params.get("quats"))  # None: isotropic
+    normals = property(lambda self: self.params.get("normals"))  # None: not stored
 
     @property
     def device(self) -> torch.device:

@@ -70,20 +70,54 @@ def project(gaussians, camera: Camera, world_to_camera: torch.Tensor,
     """
     check_world_to_camera(world_to_camera)
     means = gaussians.means
-    dev, dt = means.device, means.dtype
-    n = means.shape[0]
-    w2c = world_to_camera.to(device=dev, dtype=dt)
+    w2c = world_to_camera.to(device=means.device, dtype=means.dtype)
     R, t = w2c[:3, :3], w2c[:3, 3]
     log_amin = math.log(settings.alpha_min)
+    idx = _in_frustum(means, gaussians.logit_opacities, R, t, settings, log_amin)
 
-    with torch.no_grad():
-        z_all = means.detach() @ R.detach()[2] + t.detach()[2]
-        logo_all = torch.nn.functional.logsigmoid(gaussians.logit_opacities.detach())
-        keep = (z_all > settings.near_mm) & (z_all < settings.far_mm) & (logo_all >= log_amin)
-        idx = keep.nonzero().squeeze(1)
+    means2d, J, z = _perspective(means[idx] @ R.T + t, camera)
+    quats = None if gaussians.quats is None else gaussians.quats[idx]
+    cxx, cxy, cyy = _covariance2d(J, R, gaussians.log_scales[idx], quats)
+    cxx = cxx + settings.lowpass_px2
+    cyy = cyy + settings.lowpass_px2
+    det = cxx * cyy - cxy * cxy
+    inv_det = 1.0 / det
+    conics = torch.stack([cyy * inv_det, -cxy * inv_det, cxx * inv_det], dim=-1)
+    logo = torch.nn.functional.logsigmoid(gaussians.logit_opacities[idx])
+    level, extent, sel = _footprint(means2d, cxx, cyy, det, logo, camera, settings, log_amin)
+    all_ok = sel.numel() == idx.numel()
 
-    m = means[idx]
-    p = m @ R.T + t
+    def pick(v):
+        return v if all_ok else v[sel]
+
+    return Projected(
+        index=pick(idx),
+        means2d=pick(means2d),
+        conics=pick(conics),
+        depths=pick(z),
+        log_opacities=pick(logo),
+        colors=pick(gaussians.colors[idx]),
+        level=pick(level),
+        extent_px=pick(extent),
+        n_total=means.shape[0],
+    )
+
+
+@torch.no_grad()
+def _in_frustum(means: torch.Tensor, logit_opacities: torch.Tensor, R: torch.Tensor,
+                t: torch.Tensor, settings: RenderSettings, log_amin: float) -> torch.Tensor:
+    """(M,) indices of the Gaussians between the near and far planes that are opaque enough to
+    reach alpha_min anywhere; chosen before any division by depth (no NaN in a gradient)."""
+    z_all = means.detach() @ R.detach()[2] + t.detach()[2]
+    logo_all = torch.nn.functional.logsigmoid(logit_opacities.detach())
+    keep = (z_all > settings.near_mm) & (z_all < settings.far_mm) & (logo_all >= log_amin)
+    return keep.nonzero().squeeze(1)
+
+
+def _perspective(p: torch.Tensor, camera: Camera
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pixel centres (M, 2) of camera-frame means `p`, the (M, 2, 3) Jacobian of the
+    perspective map there, and the depths z (M,)."""
     x, y, z = p.unbind(-1)
     fx, fy = camera.fx, camera.fy
     # Jacobian of the perspective map, with x/z and y/z limited to 1.3x the field of view so that
@@ -103,52 +137,38 @@ def project(gaussians, camera: Camera, world_to_camera: torch.Tensor,
     J = torch.stack(
         [fx * inv_z, zeros, -fx * tx * inv_z, zeros, fy * inv_z, -fy * ty * inv_z], dim=-1
     ).reshape(-1, 2, 3)
-    log_s = gaussians.log_scales[idx]
-    if gaussians.quats is None:
+    return means2d, J, z
+
+
+def _covariance2d(J: torch.Tensor, R: torch.Tensor, log_s: torch.Tensor,
+                  quats: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(cxx, cxy, cyy) of the image-plane covariance J R Σ Rᵀ Jᵀ (before the low-pass)."""
+    if quats is None:
         if log_s.shape[-1] != 1:
             raise InputError("Gaussians without quaternions must have isotropic (N, 1) log-scales")
         # R S S^T R^T = s^2 I in any frame: cov2d = s^2 J J^T
         s2 = (2.0 * log_s[:, 0]).exp()
         j0, j2, j4, j5 = J[:, 0, 0], J[:, 0, 2], J[:, 1, 1], J[:, 1, 2]
-        cxx = s2 * (j0 * j0 + j2 * j2)
-        cxy = s2 * (j2 * j5)
-        cyy = s2 * (j4 * j4 + j5 * j5)
-    else:
-        scales = log_s.exp().expand(-1, 3)
-        M = (J @ R) @ quat_to_rotmat(gaussians.quats[idx])
-        Ms = M * scales.unsqueeze(1)
-        cov = Ms @ Ms.transpose(1, 2)
-        cxx, cxy, cyy = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
-    cxx = cxx + settings.lowpass_px2
-    cyy = cyy + settings.lowpass_px2
-    det = cxx * cyy - cxy * cxy
-    inv_det = 1.0 / det
-    conics = torch.stack([cyy * inv_det, -cxy * inv_det, cxx * inv_det], dim=-1)
-    logo = torch.nn.functional.logsigmoid(gaussians.logit_opacities[idx])
+        return s2 * (j0 * j0 + j2 * j2), s2 * (j2 * j5), s2 * (j4 * j4 + j5 * j5)
+    scales = log_s.exp().expand(-1, 3)
+    M = (J @ R) @ quat_to_rotmat(quats)
+    Ms = M * scales.unsqueeze(1)
+    cov = Ms @ Ms.transpose(1, 2)
+    return cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
 
-    with torch.no_grad():
-        level = torch.clamp(2.0 * (logo.detach() - log_amin), max=settings.cutoff_sigma ** 2)
-        hx = (level * cxx.detach()).sqrt()
-        hy = (level * cyy.detach()).sqrt()
-        mx, my = means2d.detach().unbind(-1)
-        ok = ((det.detach() > 0) & (level > 0)
-              & (mx + hx >= 0) & (mx - hx <= camera.width - 1)
-              & (my + hy >= 0) & (my - hy <= camera.height - 1)
-              & torch.isfinite(mx) & torch.isfinite(my) & torch.isfinite(hx) & torch.isfinite(hy))
-        sel = ok.nonzero().squeeze(1)
-        all_ok = sel.numel() == idx.numel()
 
-    def pick(v):
-        return v if all_ok else v[sel]
-
-    return Projected(
-        index=pick(idx),
-        means2d=pick(means2d),
-        conics=pick(conics),
-        depths=pick(z),
-        log_opacities=pick(logo),
-        colors=pick(gaussians.colors[idx]),
-        level=pick(level),
-        extent_px=pick(torch.stack([hx, hy], dim=-1)),
-        n_total=n,
-    )
+@torch.no_grad()
+def _footprint(means2d: torch.Tensor, cxx: torch.Tensor, cyy: torch.Tensor, det: torch.Tensor,
+               logo: torch.Tensor, camera: Camera, settings: RenderSettings, log_amin: float
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The cut level (squared Mahalanobis radius), the cut ellipse's half extents (M, 2) px, and
+    the indices (into the M) of the Gaussians whose ellipse reaches a pixel centre."""
+    level = torch.clamp(2.0 * (logo.detach() - log_amin), max=settings.cutoff_sigma ** 2)
+    hx = (level * cxx.detach()).sqrt()
+    hy = (level * cyy.detach()).sqrt()
+    mx, my = means2d.detach().unbind(-1)
+    ok = ((det.detach() > 0) & (level > 0)
+          & (mx + hx >= 0) & (mx - hx <= camera.width - 1)
+          & (my + hy >= 0) & (my - hy <= camera.height - 1)
+          & torch.isfinite(mx) & torch.isfinite(my) & torch.isfinite(hx) & torch.isfinite(hy))
+    return level, torch.stack([hx, hy], dim=-1), ok.nonzero().squeeze(1)

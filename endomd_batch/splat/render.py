@@ -39,12 +39,33 @@ class RenderResult:
     alpha: torch.Tensor  # (H, W) static silhouette alpha^s
     static_rgb: torch.Tensor  # (H, W, 3) I^s: the static field over the background
     static: FieldRender
-    transient: FieldRender | None = None
+    transient: FieldRender | None = None  # alpha^t is transient.alpha
 
-    @property
-    def transient_alpha(self) -> torch.Tensor | None:
-        """(H, W) alpha^t, or None with one field."""
-        return None if self.transient is None else self.transient.alpha
+
+def composite(static_rgb, transient_rgb, transient_alpha):
+    """Eq. 6, the one definition: Î = Î^t + (1 − α^t) ⊙ Î^s.
+
+    (H, W, 3) colours and an (H, W) alpha, torch tensors or numpy arrays alike (only arithmetic
+    and a trailing axis), so rendering, transient-only fitting and the evaluation's rebuild from
+    the exported renders evaluate the same operations in the same order."""
+    return transient_rgb + (1.0 - transient_alpha)[..., None] * static_rgb
+
+
+def _require(available: bool, message: str) -> None:
+    if not available:
+        raise ConfigError(message)
+
+
+def _cpp_available() -> bool:
+    from endomd_batch.splat.raster_cpp import kernel_available
+
+    return kernel_available()
+
+
+def _gsplat_available() -> bool:
+    from endomd_batch.splat.raster_gsplat import gsplat_available
+
+    return gsplat_available()
 
 
 def resolve_backend(settings: RenderSettings, device: torch.device) -> str:
@@ -53,33 +74,20 @@ def resolve_backend(settings: RenderSettings, device: torch.device) -> str:
     if settings.backend == "torch":
         return "torch"
     if settings.backend == "cpp":
-        if device.type != "cpu":
-            raise ConfigError(f"render.backend 'cpp' (the fused CPU kernel) needs the CPU, got {device}")
-        from endomd_batch.splat.raster_cpp import kernel_available
-
-        if not kernel_available():
-            raise ConfigError("render.backend 'cpp': the fused CPU kernel could not be built or "
-                              "loaded (run scripts/setup.sh; 'auto' falls back to 'torch')")
+        _require(device.type == "cpu",
+                 f"render.backend 'cpp' (the fused CPU kernel) needs the CPU, got {device}")
+        _require(_cpp_available(), "render.backend 'cpp': the fused CPU kernel could not be built "
+                 "or loaded (run scripts/setup.sh; 'auto' falls back to 'torch')")
         return "cpp"
     if settings.backend == "gsplat":
-        if device.type != "cuda":
-            raise ConfigError(f"render.backend 'gsplat' needs a CUDA device, got {device}")
-        from endomd_batch.splat.raster_gsplat import gsplat_available
-
-        if not gsplat_available():
-            raise ConfigError("render.backend 'gsplat' needs the optional gsplat package "
-                              "(pip install 'endomd-batch[gpu]')")
+        _require(device.type == "cuda", f"render.backend 'gsplat' needs a CUDA device, got {device}")
+        _require(_gsplat_available(), "render.backend 'gsplat' needs the optional gsplat package "
+                 "(pip install 'endomd-batch[gpu]')")
         return "gsplat"
-    if device.type == "cuda":
-        from endomd_batch.splat.raster_gsplat import gsplat_available
-
-        if gsplat_available():
-            return "gsplat"
-    if device.type == "cpu":
-        from endomd_batch.splat.raster_cpp import kernel_available
-
-        if kernel_available():
-            return "cpp"
+    if device.type == "cuda" and _gsplat_available():
+        return "gsplat"
+    if device.type == "cpu" and _cpp_available():
+        return "cpp"
     return "torch"
 
 
@@ -221,6 +229,6 @@ def render(fields, camera: Camera, world_to_camera: torch.Tensor | Sequence[torc
         return RenderResult(rgb=rgb_s, depth=static.depth, alpha=static.alpha, static_rgb=rgb_s,
                             static=static)
     transient = render_field(fields[1], camera, poses[1], settings)
-    rgb = transient.rgb + (1.0 - transient.alpha).unsqueeze(-1) * rgb_s  # Eq. 6
+    rgb = composite(rgb_s, transient.rgb, transient.alpha)
     return RenderResult(rgb=rgb, depth=static.depth, alpha=static.alpha, static_rgb=rgb_s,
                         static=static, transient=transient)
