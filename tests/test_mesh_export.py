@@ -116,3 +116,28 @@ def test_only_reliable_keyframes_are_fused():
 def test_export_settings_reject_a_truncation_below_the_voxel():
     with pytest.raises(ValueError, match="trunc_mm"):
         ExportSettings(voxel_mm=2.0, trunc_mm=1.0)
+
+
+def test_mesh_views_are_the_evaluation_renders(tmp_path, settings):
+    """Mesh export and evaluation render the static PLY with one renderer: the fused depth is
+    the evaluated depth wherever the silhouette passes min_alpha, and the colours are its
+    8-bit quantisation."""
+    from endomd_batch.config import EndoMDConfig
+    from endomd_batch.evaluate.renders import StaticRenderer
+
+    ply = _scene(tmp_path, blob=True)
+    cfg = EndoMDConfig(device="cpu")
+    poses = _poses()
+    poses[-1][0, 3] = 15.0  # past the plane's edge: part of the view is empty
+    views = render_static_views(ply, K, W, H, poses, cfg.render, settings)
+    ev = StaticRenderer(ply, K, W, H, cfg)
+    empty_seen = False
+    for view, c2w in zip(views, poses, strict=True):
+        r = ev(c2w)
+        kept = r.alpha >= settings.min_alpha
+        assert kept.any()
+        assert np.array_equal(view.depth_mm[kept], r.depth[kept])
+        assert (view.depth_mm[~kept] == 0).all()
+        empty_seen = empty_seen or bool((~kept).any())
+        assert np.array_equal(view.rgb, (r.rgb * 255.0).round().astype(np.uint8))
+    assert empty_seen

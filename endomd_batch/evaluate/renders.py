@@ -3,52 +3,27 @@ and the composite Î = Î^t + (1 − α^t)·Î^s (Eq. 6) with the transient fiel
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from endomd_batch.config import EndoMDConfig
+from endomd_batch.device import resolve_device
 from endomd_batch.export.exr import mask_name, read_alpha_exr
 from endomd_batch.export.transient import MASK_DIR, RENDERS_NAME, TransientRenders
-from endomd_batch.splat.camera import Camera
-from endomd_batch.splat.ply import read_ply
-from endomd_batch.splat.render import render
+from endomd_batch.splat.render import composite
+from endomd_batch.splat.static_map import StaticMapRenderer, StaticRender
+
+__all__ = ["StaticRender", "StaticRenderer", "TransientOutputs"]
 
 
-def eval_device(cfg: EndoMDConfig) -> torch.device:
-    d = cfg.device
-    if d == "auto":
-        d = "cuda" if torch.cuda.is_available() else "cpu"
-    if d.startswith("cuda") and not torch.cuda.is_available():
-        d = "cpu"
-    return torch.device(d)
-
-
-@dataclass
-class StaticRender:
-    rgb: np.ndarray  # (H, W, 3) float32 in [0, 1], over the config's background
-    depth: np.ndarray  # (H, W) float32 mm, 0 where the map is empty
-    alpha: np.ndarray  # (H, W) float32 static silhouette
-
-
-class StaticRenderer:
-    """The final static map (static_gaussians.ply) rendered with the run's render settings."""
+class StaticRenderer(StaticMapRenderer):
+    """The final static map rendered with the run's render settings on the run's device (the
+    CPU where the named GPU is not there: reading outputs back gives the same either way)."""
 
     def __init__(self, ply_path: Path, K: np.ndarray, width: int, height: int, cfg: EndoMDConfig):
-        self.device = eval_device(cfg)
-        # three scale columns whatever the field was: an isotropic map renders the same
-        self.gaussians = read_ply(ply_path, isotropic=False, device=self.device)
-        self.camera = Camera.from_K(K, width, height)
-        self.settings = cfg.render
-
-    @torch.no_grad()
-    def __call__(self, c2w: np.ndarray) -> StaticRender:
-        w2c = torch.as_tensor(np.linalg.inv(c2w), dtype=torch.float32, device=self.device)
-        r = render(self.gaussians, self.camera, w2c, self.settings)
-        return StaticRender(r.static_rgb.clamp(0, 1).float().cpu().numpy(),
-                            r.depth.float().cpu().numpy(), r.alpha.float().cpu().numpy())
+        super().__init__(ply_path, K, width, height, cfg.render,
+                         resolve_device(cfg.device, fall_back_to_cpu=True))
 
 
 class TransientOutputs:
@@ -80,7 +55,7 @@ class TransientOutputs:
         r = self._renders
         if r is None or index not in r:
             return None
-        return np.clip(r.rgb(index) + (1.0 - r.alpha(index))[..., None] * static_rgb, 0.0, 1.0)
+        return np.clip(composite(static_rgb, r.rgb(index), r.alpha(index)), 0.0, 1.0)
 
     def close(self) -> None:
         if self._renders is not None:

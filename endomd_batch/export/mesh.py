@@ -17,6 +17,7 @@ import numpy as np
 from endomd_batch.atomic import atomic_path
 from endomd_batch.errors import InputError
 from endomd_batch.export.settings import ExportSettings
+from endomd_batch.splat.static_map import StaticMapRenderer
 
 
 @dataclass(frozen=True)
@@ -52,26 +53,15 @@ def render_static_views(ply_path: Path, K: np.ndarray, width: int, height: int,
                         settings: ExportSettings, device: str = "cpu") -> list[RGBDView]:
     """Render the static field of `ply_path` at each pose (on `device`: the worker's GPU renders
     hundreds of full-size keyframes in seconds); depth kept where alpha ≥ min_alpha."""
-    import torch
-
-    from endomd_batch.splat.camera import Camera
-    from endomd_batch.splat.ply import read_ply
-    from endomd_batch.splat.render import render
-
-    gaussians = read_ply(ply_path, device=device)
-    camera = Camera.from_K(K, width, height)
+    renderer = StaticMapRenderer(ply_path, K, width, height, render_settings, device)
     views = []
-    with torch.no_grad():
-        for c2w in poses_c2w:
-            w2c = torch.from_numpy(np.linalg.inv(c2w)).to(device=device, dtype=torch.float32)
-            res = render(gaussians, camera, w2c, render_settings)
-            alpha = res.alpha.cpu().numpy()
-            depth = res.depth.cpu().numpy().astype(np.float32)
-            # the silhouette-normalised depth is unreliable where few Gaussians cover a pixel
-            depth = np.where((alpha >= settings.min_alpha) & np.isfinite(depth), depth, 0.0)
-            rgb = (res.static_rgb.clamp(0, 1).cpu().numpy() * 255.0).round().astype(np.uint8)
-            views.append(RGBDView(rgb, depth.astype(np.float32), np.asarray(K, np.float64),
-                                  np.asarray(c2w, np.float64)))
+    for c2w in poses_c2w:
+        res = renderer(c2w)
+        # the silhouette-normalised depth is unreliable where few Gaussians cover a pixel
+        depth = np.where((res.alpha >= settings.min_alpha) & np.isfinite(res.depth), res.depth, 0.0)
+        rgb = (res.rgb * 255.0).round().astype(np.uint8)
+        views.append(RGBDView(rgb, depth.astype(np.float32), np.asarray(K, np.float64),
+                              np.asarray(c2w, np.float64)))
     return views
 
 

@@ -14,6 +14,7 @@ import math
 import torch
 
 from endomd_batch.errors import InputError
+from endomd_batch.geometry.pinhole import backproject
 from endomd_batch.splat.camera import Camera
 from endomd_batch.splat.field import GaussianField, add_gaussians, remove_gaussians
 from endomd_batch.splat.project import check_world_to_camera
@@ -72,9 +73,7 @@ def pixel_gaussians(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_m
     dt = depth_mm.dtype if depth_mm.is_floating_point() else torch.float32
     n = v.numel()
     z = depth_mm.detach()[v, u].to(dt)
-    x = (u.to(dt) - camera.cx) / camera.fx * z
-    y = (v.to(dt) - camera.cy) / camera.fy * z
-    p_cam = torch.stack([x, y, z], dim=1)
+    p_cam = backproject(u.to(dt), v.to(dt), z, camera.fx, camera.fy, camera.cx, camera.cy)
     w2c = world_to_camera.detach().to(device=z.device, dtype=dt)
     R, t = w2c[:3, :3], w2c[:3, 3]
     log_s = scale_mm.to(dt).log().unsqueeze(1)

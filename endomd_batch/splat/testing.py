@@ -10,6 +10,7 @@ import math
 
 import torch
 
+from endomd_batch.geometry.pinhole import backproject
 from endomd_batch.splat.camera import Camera
 from endomd_batch.splat.field import Gaussians
 from endomd_batch.splat.project import Projected
@@ -36,7 +37,7 @@ def random_gaussians(n: int, camera: Camera, *, generator: torch.Generator | Non
     z = uni(*depth_mm, n)
     u = uni(-0.05 * camera.width, 1.05 * camera.width, n)
     v = uni(-0.05 * camera.height, 1.05 * camera.height, n)
-    means = torch.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], 1)
+    means = backproject(u, v, z, camera.fx, camera.fy, camera.cx, camera.cy)
     log_s = uni(math.log(scale_mm[0]), math.log(scale_mm[1]), n, 1 if isotropic else 3)
     quats = None if isotropic else torch.randn(n, 4, generator=g, dtype=torch.float64)
     out = Gaussians(means=means, log_scales=log_s,
