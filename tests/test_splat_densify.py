@@ -124,3 +124,26 @@ def test_prune_low_opacity_too_large_and_non_finite():
     assert prune_mask(field, s).tolist() == [False, True, True, True, True, False]
     assert prune(field, s) == 4 and len(field) == 2
     assert prune(field, s) == 0
+
+
+def test_static_strategy_densifies_before_a_frame_and_prunes_on_its_schedule():
+    """The strategy's hooks: `before_frame` adds what `densify_from_frame` would, `after_frame`
+    asks for the prune mask only on every `prune_every_frames`-th mapped frame."""
+    from endomd_batch.splat.strategy import DensifyPruneStrategy
+
+    cam = Camera(16, 12, fx=12.0, fy=12.0, cx=7.5, cy=5.5)
+    rgb = torch.full((12, 16, 3), 0.5, dtype=F64)
+    depth = torch.full((12, 16), 30.0, dtype=F64)
+    strategy = DensifyPruneStrategy(DensifySettings(), PruneSettings(min_opacity=0.6),
+                                    prune_every_frames=3)
+    field = GaussianField.empty(FieldSettings(), dtype=F64)
+    ref = GaussianField.empty(FieldSettings(), dtype=F64)
+    n = strategy.before_frame(field, rgb, depth, cam, torch.eye(4, dtype=F64))
+    assert n == densify_from_frame(ref, rgb, depth, cam, torch.eye(4, dtype=F64),
+                                   DensifySettings()) > 0
+    for name, p in field.params.items():
+        assert torch.equal(p, ref.params[name])
+    # initial opacity below min_opacity: all would go, but only on the schedule
+    assert [strategy.after_frame(field, k) is None for k in (1, 2, 3, 4, 6)] == [
+        True, True, False, True, False]
+    assert bool(strategy.after_frame(field, 3).all())

@@ -13,16 +13,18 @@ from endomd_batch.config import load_config
 from endomd_batch.data.framestore import Frame
 from endomd_batch.export.exr import read_alpha_exr, write_alpha_exr
 from endomd_batch.matching.dis import DISMatcher
-from endomd_batch.slam.mapper import MapView, StaticMapper, composite, mapping_loss
+from endomd_batch.slam.mapper import MapperSettings, MapView, StaticMapper, mapping_loss
 from endomd_batch.slam.system import SlamSystem
 from endomd_batch.slam.tracker import MIN_TRANSIENT_WEIGHT, transient_weights
 from endomd_batch.slam.transient import (
+    TransientRecycling,
+    TransientSet,
     activity,
     carry_transient_set,
     init_transient_set,
     recycle,
 )
-from endomd_batch.splat import Camera, render
+from endomd_batch.splat import Camera, composite, render
 
 W, H, F = 80, 64, 64.0
 K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1.0]])
@@ -72,6 +74,16 @@ def camera() -> Camera:
     return Camera.from_K(K, W, H)
 
 
+def _mapper(cfg, camera) -> StaticMapper:
+    """A mapper built as the SLAM builds it: handed only the sections it reads."""
+    return StaticMapper(MapperSettings.from_config(cfg), camera, torch.device("cpu"),
+                        np.random.default_rng(0))
+
+
+def _loss(out, view, cfg):
+    return mapping_loss(out, view, cfg.mapping, cfg.decomposition)
+
+
 def test_initialisation_backprojects_valid_pixels_onto_the_surface(camera, one_torch_thread):
     cfg = _cfg()
     v = view(3)
@@ -92,16 +104,17 @@ def test_initialisation_backprojects_valid_pixels_onto_the_surface(camera, one_t
 
 def test_composite_is_eq6_and_the_loss_has_the_separation_terms(camera, one_torch_thread):
     cfg = _cfg()
-    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper = _mapper(cfg, camera)
     v = view(0)
     mapper.map_frame(v, [])
     ts = mapper.transients[0]
     out = render([mapper.field, ts.field], camera, [v.world_to_camera, ts.world_to_camera],
                  cfg.render)
-    assert torch.allclose(out.rgb, composite(out.static_rgb, out.transient), atol=1e-6)
+    assert torch.allclose(out.rgb, composite(out.static_rgb, out.transient.rgb,
+                                               out.transient.alpha), atol=1e-6)
     base = _cfg("decomposition.w_transient=0", "decomposition.w_background=0")
     m = v.valid
-    extra = float((mapping_loss(out, v, cfg) - mapping_loss(out, v, base)).detach())
+    extra = float((_loss(out, v, cfg) - _loss(out, v, base)).detach())
     d = cfg.decomposition
     want = d.w_transient * float(out.transient.alpha[m].mean().detach()) + d.w_background * float(
         (1 - out.alpha[m]).mean().detach())
@@ -113,7 +126,7 @@ def test_separation_gradients_push_transient_alpha_down_and_static_alpha_up(came
     """Where the static field already explains the frame, only Eq. 7's separation terms act:
     descent lowers every transient opacity and raises the static ones."""
     cfg = _cfg("mapping.lambda_rgb=0", "mapping.lambda_depth=0")
-    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper = _mapper(cfg, camera)
     v = view(0)
     mapper.map_frame(v, [])
     ts = mapper.transients[0]
@@ -121,7 +134,7 @@ def test_separation_gradients_push_transient_alpha_down_and_static_alpha_up(came
     ts.field.zero_grad()
     out = render([mapper.field, ts.field], camera, [v.world_to_camera, ts.world_to_camera],
                  cfg.render)
-    mapping_loss(out, v, cfg).backward()
+    _loss(out, v, cfg).backward()
     g_t = ts.field.params["logit_opacities"].grad
     g_s = mapper.field.params["logit_opacities"].grad
     visible_t = g_t != 0
@@ -168,6 +181,32 @@ def test_recycling_keeps_the_count_and_the_optimizer_state_aligned(camera, one_t
     assert bool((activity(ts, camera, cfg.render)[inactive] > 0).all())
 
 
+def test_recycling_strategy_recycles_on_the_sets_own_step_schedule(camera, one_torch_thread):
+    """TransientRecycling.after_step: nothing (and no random draw) off the schedule; on it,
+    exactly `recycle` with the composite's residual on valid pixels."""
+    cfg = _cfg("decomposition.recycle_every_iterations=3")
+    d = cfg.decomposition
+    v = view(0)
+    ts = init_transient_set(0, v.rgb, v.depth, v.valid, camera, v.world_to_camera, d,
+                            np.random.default_rng(1))
+    with torch.no_grad():
+        ts.field.params["logit_opacities"][::4] = -30.0  # a quarter of the slots inactive
+    twin = TransientSet.from_state_dict(ts.state_dict(), d)
+    pred = v.rgb.flip(1)  # a composite that is wrong somewhere
+    strategy = TransientRecycling(d, cfg.render)
+    rng, rng_twin = np.random.default_rng(7), np.random.default_rng(7)
+    ts.steps = 2
+    assert strategy.after_step(ts, camera, v.rgb, v.depth, v.valid, pred, rng) == 0
+    assert rng.random() == rng_twin.random()  # no draw was taken
+    ts.steps = 3
+    n = strategy.after_step(ts, camera, v.rgb, v.depth, v.valid, pred, rng)
+    residual = torch.where(v.valid, (pred - v.rgb).abs().mean(-1), torch.zeros(H, W))
+    assert n == recycle(twin, camera, v.rgb, v.depth, v.valid, residual, d, cfg.render,
+                        rng_twin) > 0
+    for name, p in ts.field.params.items():
+        assert torch.equal(p, twin.field.params[name])
+
+
 def test_carried_set_keeps_its_pixels_and_is_an_independent_copy(camera, one_torch_thread):
     cfg = _cfg()
     d = cfg.decomposition
@@ -186,7 +225,7 @@ def test_carried_set_keeps_its_pixels_and_is_an_independent_copy(camera, one_tor
 
 def test_gate_closed_fits_only_the_transient_set(camera, one_torch_thread):
     cfg = _cfg()
-    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper = _mapper(cfg, camera)
     mapper.map_frame(view(0), [])
     frozen = {k: v.detach().clone() for k, v in mapper.field.params.items()}
     stats = mapper.fit_transient_only(view(1, blob=True))
@@ -282,8 +321,8 @@ def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(came
     out = RenderResult(rgb=v.rgb, depth=v.depth, alpha=torch.ones(h, w), static_rgb=v.rgb,
                        static=tr, transient=tr)
     # static depth = the wall everywhere; the covered pixels' observation says 2 mm
-    d_off = float(mapping_loss(out, v_near, off)) - float(mapping_loss(out, v, off))
-    d_on = float(mapping_loss(out, v_near, on)) - float(mapping_loss(out, v, on))
+    d_off = float(_loss(out, v_near, off)) - float(_loss(out, v, off))
+    d_on = float(_loss(out, v_near, on)) - float(_loss(out, v, on))
     assert d_off == pytest.approx((PLANE_Z - 2.0) * float(disc.float().mean()), rel=1e-4)
     assert d_on == pytest.approx(0.0, abs=1e-6)
 
@@ -291,7 +330,7 @@ def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(came
     # of it (no mapping steps, so the new frame's set is rendered as densification saw it)
     on = _cfg("decomposition.occlusion_aware_static=true", "mapping.iterations=0")
     off = _cfg("mapping.iterations=0")
-    mapper = StaticMapper(on, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper = _mapper(on, camera)
     mapper.map_frame(view(0), [])
     n0 = len(mapper.field)
     ts = mapper.last_transient
@@ -313,7 +352,7 @@ def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(came
     u = (pc[:, 0] / pc[:, 2] * camera.fx + camera.cx).round().long().clamp(0, w - 1)
     v_px = (pc[:, 1] / pc[:, 2] * camera.fy + camera.cy).round().long().clamp(0, h - 1)
     assert stats.added > 0 and not bool(covered[v_px, u].any())
-    plain = StaticMapper(off, camera, torch.device("cpu"), np.random.default_rng(0))
+    plain = _mapper(off, camera)
     plain.map_frame(view(0), [])
     assert plain.map_frame(far, []).added > 1.5 * stats.added
 
@@ -326,7 +365,7 @@ def test_alpha_carry_starts_each_gaussian_at_the_previous_frames_alpha(carry, ca
     cfg = _cfg("mapping.iterations=0", f"decomposition.carry={str(carry).lower()}")
     d = cfg.decomposition
     assert d.carry_as == "alpha"
-    mapper = StaticMapper(cfg, camera, torch.device("cpu"), np.random.default_rng(0))
+    mapper = _mapper(cfg, camera)
     mapper.map_frame(view(0), [])
     prev = mapper.last_transient
     with torch.no_grad():  # opaque on the left of the view, gone on the right

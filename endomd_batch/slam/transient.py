@@ -13,7 +13,8 @@ weight over its frame in pixels (Σ_u w_i(u), exactly the gradient of the render
 respect to its colour); slots with a_i < τ_act are recycled on a fixed schedule — some duplicate
 the most active Gaussians (a copy beside each), the rest are re-sampled at the pixels the
 composite explains worst — so the set stays at N_t and its Adam state stays aligned
-(`reset_gaussians` zeroes the moments of the rows it overwrites).
+(`reset_gaussians` zeroes the moments of the rows it overwrites). `TransientRecycling` is that
+schedule as a strategy object (the static field's is splat/strategy.py).
 """
 
 from __future__ import annotations
@@ -236,3 +237,32 @@ def recycle(ts: TransientSet, camera: Camera, rgb: torch.Tensor, depth_mm: torch
             values[name].append(fresh[name].to(f.dtype))
     reset_gaussians(f, inactive, {name: torch.cat(vals) for name, vals in values.items()})
     return k
+
+
+def composite_residual(pred_rgb: torch.Tensor, rgb: torch.Tensor,
+                       valid: torch.Tensor) -> torch.Tensor:
+    """(H, W) mean absolute colour error of the composite on valid pixels, 0 elsewhere (where
+    re-sampled slots go)."""
+    r = (pred_rgb.detach() - rgb).abs().mean(-1)
+    return torch.where(valid, r, torch.zeros_like(r))
+
+
+@dataclass(frozen=True)
+class TransientRecycling:
+    """The transient sets' strategy (Eq. 9), in the shape of gsplat's strategies: after each
+    optimisation step of a set, every `recycle_every_iterations`-th step of that set (its own
+    count, `TransientSet.steps`) recycles its inactive slots in place (`recycle`: the set keeps
+    N_t Gaussians, field.reset_gaussians zeroes the overwritten rows' Adam moments)."""
+
+    settings: DecompositionSettings
+    render: RenderSettings
+
+    def after_step(self, ts: TransientSet, camera: Camera, rgb: torch.Tensor,
+                   depth_mm: torch.Tensor, valid: torch.Tensor, pred_rgb: torch.Tensor,
+                   rng: np.random.Generator) -> int:
+        """Slots recycled after the step `ts.steps` that the set just took (0 when not due).
+        `pred_rgb`: the step's composite, before the step (where the set explained worst)."""
+        if ts.steps % self.settings.recycle_every_iterations:
+            return 0
+        return recycle(ts, camera, rgb, depth_mm, valid, composite_residual(pred_rgb, rgb, valid),
+                       self.settings, self.render, rng)
