@@ -48,6 +48,7 @@ def _instrument(acc: dict) -> None:
 
     import endomd_batch.slam.mapper as mapper
     import endomd_batch.splat.raster_torch as rt
+    import endomd_batch.splat.strategy as strategy
     from endomd_batch.splat.field import GaussianField
 
     render = importlib.import_module("endomd_batch.splat.render")  # the package exports a function of that name
@@ -66,9 +67,10 @@ def _instrument(acc: dict) -> None:
                           ("_blend_backward", "blend bwd")):
             if hasattr(rc, name):
                 setattr(rc, name, _timed(acc, key, getattr(rc, name)))
-    for name in ("densify_from_frame", "prune", "prune_mask", "remove_gaussians"):
-        if hasattr(mapper, name):  # whichever of these the mapper imports
-            setattr(mapper, name, _timed(acc, "densify+prune", getattr(mapper, name)))
+    for module in (mapper, strategy):  # the mapper and its static field's strategy
+        for name in ("densify_from_frame", "prune", "prune_mask", "remove_gaussians"):
+            if hasattr(module, name):  # whichever of these the module imports
+                setattr(module, name, _timed(acc, "densify+prune", getattr(module, name)))
     mapper.mapping_loss = _timed(acc, "loss", mapper.mapping_loss)
     GaussianField.step = _timed(acc, "adam step", GaussianField.step)
     torch.Tensor.backward = _timed(acc, "backward total", torch.Tensor.backward)
