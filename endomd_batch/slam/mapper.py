@@ -30,7 +30,15 @@ from endomd_batch.slam.transient import (
     carry_transient_set,
     init_transient_set,
 )
-from endomd_batch.splat import Camera, GaussianField, render
+from endomd_batch.splat import (
+    Camera,
+    DensifySettings,
+    FieldSettings,
+    GaussianField,
+    PruneSettings,
+    RenderSettings,
+    render,
+)
 from endomd_batch.splat.field import remove_gaussians
 from endomd_batch.splat.render import (
     FieldRender,
@@ -40,15 +48,7 @@ from endomd_batch.splat.render import (
     light_factor,
     render_field,
 )
-from endomd_batch.splat.settings import (
-    DensifySettings,
-    FieldSettings,
-    PruneSettings,
-    RenderSettings,
-)
 from endomd_batch.splat.strategy import DensifyPruneStrategy
-
-__all__ = ["MapStats", "MapView", "MapperSettings", "StaticMapper", "mapping_loss"]
 
 # A pixel its frame's transient set covers at least half (α^t ≥ 0.5) shows the artefact more
 # than the tissue behind it: no static Gaussian is densified there (occlusion-aware static).

@@ -18,6 +18,9 @@ from endomd_batch.splat.field import Gaussians
 from endomd_batch.splat.project import check_world_to_camera, project
 from endomd_batch.splat.settings import RenderSettings
 
+# Stored normals are unit vectors or zero (unknown): any norm above one half is a known normal.
+KNOWN_NORMAL_MIN_NORM = 0.5
+
 
 @dataclass
 class FieldRender:
@@ -165,7 +168,7 @@ def lambert(normals: torch.Tensor, points: torch.Tensor, settings: RenderSetting
     (the camera) on surfaces with unit `normals` at `points` (both camera frame, (..., 3)); 1
     where the normal is unknown (zero). No gradient."""
     n = normals.detach()
-    known = n.norm(dim=-1) > 0.5
+    known = n.norm(dim=-1) > KNOWN_NORMAL_MIN_NORM
     cos = (n * points.detach()).sum(-1).abs() / points.detach().norm(dim=-1).clamp_min(1e-12)
     f = cos.clamp(settings.light_cosine_min, 1.0) ** settings.light_cosine_exponent
     return torch.where(known, f, torch.ones_like(f))
