@@ -97,9 +97,10 @@ class StaticMapper:
         self.camera = camera
         self.device = device
         self.rng = rng
-        self.growth = DensifyPruneStrategy(settings.densify, settings.prune,
-                                           settings.mapping.prune_every_frames)
-        self.recycling = TransientRecycling(settings.decomposition, settings.render)
+        # when the static field grows and is thinned; when the transient sets recycle (Eq. 9)
+        self.static_strategy = DensifyPruneStrategy(settings.densify, settings.prune,
+                                                    settings.mapping.prune_every_frames)
+        self.transient_strategy = TransientRecycling(settings.decomposition, settings.render)
         # per-Gaussian normals only when the render shades with them (Lambert's cosine)
         self.field = GaussianField.empty(settings.field, device=device,
                                          normals=settings.render.light_cosine_exponent > 0)
@@ -228,7 +229,7 @@ class StaticMapper:
                 recycled += self._step_transient(ts, target, out.rgb)
             loss_val = float(loss.detach())
         self.mapped_frames += 1
-        pruned = self._remove(self.growth.after_frame(self.field, self.mapped_frames))
+        pruned = self._remove(self.static_strategy.after_frame(self.field, self.mapped_frames))
         return MapStats(added, pruned, self.settings.mapping.iterations, loss_val, recycled)
 
     def _grow(self, view: MapView) -> int:
@@ -246,7 +247,7 @@ class StaticMapper:
         if view.trust is not None:  # safe mapping with evidence: none where untrusted
             depth = torch.where(view.trust > TRUSTED_MIN, depth, torch.zeros_like(depth))
         n_before = len(self.field)
-        added = self.growth.before_frame(
+        added = self.static_strategy.before_frame(
             self.field, self._albedo(view, normals), depth, self.camera, view.world_to_camera,
             render=before.static if before is not None else None, normals_cam=normals)
         self._record_provenance(n_before, view)
@@ -274,8 +275,8 @@ class StaticMapper:
         """One optimiser step of a transient set, then its strategy (recycling, Eq. 9)."""
         ts.field.step()
         ts.steps += 1
-        return self.recycling.after_step(ts, self.camera, view.rgb, view.depth, view.valid,
-                                         pred_rgb, self.rng)
+        return self.transient_strategy.after_step(ts, self.camera, view.rgb, view.depth,
+                                                  view.valid, pred_rgb, self.rng)
 
     def _remove(self, mask: torch.Tensor | None) -> int:
         """Remove the static Gaussians in `mask` (with their Adam moments and provenance)."""
@@ -335,9 +336,8 @@ class StaticMapper:
             ts.field.zero_grad()
             tr = render_field(ts.field, self.camera, ts.world_to_camera, c.render)
             out = RenderResult(rgb=composite(static.static_rgb, tr.rgb, tr.alpha),
-                               depth=static.depth,
-                               alpha=static.alpha, static_rgb=static.static_rgb,
-                               static=static.static, transient=tr)
+                               depth=static.depth, alpha=static.alpha,
+                               static_rgb=static.static_rgb, static=static.static, transient=tr)
             # Eq. 7 as for a mapped frame; its depth and w_bg terms are constants here
             loss = mapping_loss(out, view, c.mapping, d)
             loss.backward()
