@@ -64,7 +64,7 @@ from endomd_batch.slam.loop_state import (
     decode_state,
     encode_state,
 )
-from endomd_batch.slam.mapper import MapStats, MapView, StaticMapper
+from endomd_batch.slam.mapper import MapperSettings, MapStats, MapView, StaticMapper
 from endomd_batch.slam.memory import Keyframe, KeyframeBank
 from endomd_batch.slam.motion import interpolate, map_search_path, mean_velocity, prior_step
 from endomd_batch.slam.relocalize import (
@@ -98,7 +98,8 @@ class SlamSystem:
         self.device = device or resolve_device(cfg.device)
         self.rng = np.random.default_rng(cfg.seed)
         self.camera = Camera.from_K(self.K, width, height)
-        self.mapper = StaticMapper(cfg, self.camera, self.device, self.rng)
+        self.mapper = StaticMapper(MapperSettings.from_config(cfg), self.camera, self.device,
+                                   self.rng)
         self.state = self._fresh_state()
         self.on_transient = on_transient
         le = cfg.decomposition.lens_evidence
