@@ -266,7 +266,7 @@ def ingest_sequence(
                         f.cancel()
             pinhole = geom.tables.pinhole
             writer.finish(
-                K=pinhole.K,
+                K=pinhole.matrix,
                 frame_index=np.asarray(ids),
                 poses=None if poses_all is None else poses_all[ids],
                 attrs={

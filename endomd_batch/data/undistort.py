@@ -15,22 +15,8 @@ import numpy as np
 
 from endomd_batch.data.omni import OmniIntrinsics, project
 from endomd_batch.errors import InputError
-
-
-@dataclass(frozen=True)
-class Pinhole:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
-        )
+from endomd_batch.geometry import pinhole as pinhole_model
+from endomd_batch.geometry.camera import Camera
 
 
 def _target_pixels(width: int, height: int, border_only: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -45,9 +31,8 @@ def _target_pixels(width: int, height: int, border_only: bool) -> tuple[np.ndarr
     return uu, vv
 
 
-def _source_coords(omni: OmniIntrinsics, pin: Pinhole, u: np.ndarray, v: np.ndarray):
-    rays = np.stack([(u - pin.cx) / pin.fx, (v - pin.cy) / pin.fy, np.ones_like(u)], axis=-1)
-    return project(omni, rays)
+def _source_coords(omni: OmniIntrinsics, pin: Camera, u: np.ndarray, v: np.ndarray):
+    return project(omni, pinhole_model.rays(u, v, pin.fx, pin.fy, pin.cx, pin.cy))
 
 
 def _inside(omni: OmniIntrinsics, su, sv, ok, valid_src: np.ndarray | None, margin: float):
@@ -66,13 +51,13 @@ def fit_pinhole(
     height: int,
     valid_src: np.ndarray | None = None,
     margin_px: float = 1.0,
-) -> Pinhole:
+) -> Camera:
     """The widest centred pinhole at width×height whose border maps inside the valid source."""
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
     u, v = _target_pixels(width, height, border_only=True)
 
     def fits(f: float) -> bool:
-        pin = Pinhole(width, height, f, f, cx, cy)
+        pin = Camera(width, height, f, f, cx, cy)
         su, sv, ok = _source_coords(omni, pin, u, v)
         return bool(_inside(omni, su, sv, ok, valid_src, margin_px).all())
 
@@ -89,14 +74,14 @@ def fit_pinhole(
             hi = mid
         else:
             lo = mid
-    return Pinhole(width, height, hi, hi, cx, cy)
+    return Camera(width, height, hi, hi, cx, cy)
 
 
 @dataclass(frozen=True)
 class RemapTables:
     """Everything needed to undistort one frame, computed once per sequence."""
 
-    pinhole: Pinhole
+    pinhole: Camera  # the undistorted view
     source_size: tuple[int, int]  # (width, height) of the source frames
     rgb_prescale: float  # source RGB is reduced by this (pyrDown, a power of 2) before the remap
     rgb_map_x: np.ndarray  # float32 (H, W): coordinates in the pre-scaled source
@@ -114,7 +99,7 @@ class RemapTables:
 
 def build_remap(
     omni: OmniIntrinsics,
-    pinhole: Pinhole,
+    pinhole: Camera,
     valid_src: np.ndarray | None = None,
 ) -> RemapTables:
     u, v = _target_pixels(pinhole.width, pinhole.height, border_only=False)

@@ -13,8 +13,9 @@ import numpy as np
 
 from endomd_batch.data.c3vd import decode_rgb
 from endomd_batch.data.omni import OmniIntrinsics
-from endomd_batch.data.undistort import Pinhole, RemapTables, build_remap, remap_rgb
+from endomd_batch.data.undistort import RemapTables, build_remap, remap_rgb
 from endomd_batch.errors import InputError
+from endomd_batch.geometry.camera import Camera
 
 GROUNDTRUTH_DIR = "groundtruth"
 
@@ -102,7 +103,7 @@ def remap_tables_for_store(store) -> RemapTables | None:
     if (intr.width, intr.height) != (w, h):
         intr = intr.scaled(w, h)
     K = store.K
-    pin = Pinhole(store.width, store.height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+    pin = Camera(store.width, store.height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
                   float(K[1, 2]))
     return build_remap(intr, pin, None)
 

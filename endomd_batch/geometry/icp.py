@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.se3 import exp_so3, from_rt
 
 
@@ -24,10 +25,9 @@ class IcpResult:
 
 
 def depth_to_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w]
-    z = depth.astype(np.float64)
-    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    """(H, W, 3) float64 camera-frame point of every pixel of a z-depth map."""
+    v, u = pinhole.pixel_grid(*depth.shape)
+    return pinhole.backproject(u, v, depth.astype(np.float64), *pinhole.intrinsics_entries(K))
 
 
 def normals_from_points(P: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +63,7 @@ def icp_point_to_plane(
     inlier_mm: float = 0.3,
 ) -> IcpResult:
     """Refine T (source → reference camera) by Gauss–Newton point-to-plane steps."""
+    intrinsics = pinhole.intrinsics_entries(K)
     Pref = depth_to_points(ref_depth, K)
     Nref, nok = normals_from_points(Pref, ref_valid)
     h, w = ref_depth.shape
@@ -75,8 +76,8 @@ def icp_point_to_plane(
     for it in range(iterations + 1):
         q = src_pts @ T[:3, :3].T + T[:3, 3]
         front = q[:, 2] > 1e-6
-        u = np.rint(K[0, 0] * q[:, 0] / np.where(front, q[:, 2], 1) + K[0, 2]).astype(np.intp)
-        v = np.rint(K[1, 1] * q[:, 1] / np.where(front, q[:, 2], 1) + K[1, 2]).astype(np.intp)
+        uf, vf = pinhole.project(q[:, 0], q[:, 1], np.where(front, q[:, 2], 1), *intrinsics)
+        u, v = np.rint(uf).astype(np.intp), np.rint(vf).astype(np.intp)
         inside = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
         qi, ui, vi = q[inside], u[inside], v[inside]
         okn = nok[vi, ui]

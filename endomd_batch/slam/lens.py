@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from endomd_batch.config.models import LensEvidenceSettings
+from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.se3 import inv
 
 _LOG_EPS = 1.0 / 255.0  # one grey level: keeps log() finite on black pixels
@@ -135,9 +136,11 @@ def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
     earlier camera's (T_{t−k}^{-1} T_t)."""
     h, w = depth.shape
     f32 = np.float32
-    fx, fy, cx, cy = (f32(K[0, 0]), f32(K[1, 1]), f32(K[0, 2]), f32(K[1, 2]))
-    rx = (np.arange(w, dtype=f32)[None, :] - cx) / fx  # x/z of each pixel's ray
-    ry = (np.arange(h, dtype=f32)[:, None] - cy) / fy
+    # float32 intrinsics: the whole flow is computed in float32 (cv2.remap's map type)
+    fx, fy, cx, cy = (f32(k) for k in pinhole.intrinsics_entries(K))
+    # x/z, y/z of each pixel's ray, as a (1, W) row and an (H, 1) column
+    rx, ry = pinhole.ray_xy(np.arange(w, dtype=f32)[None, :], np.arange(h, dtype=f32)[:, None],
+                            fx, fy, cx, cy)
     z = np.asarray(depth, f32)
     R, t = cur_to_prev[:3, :3].astype(f32), cur_to_prev[:3, 3].astype(f32)
     # R (z·(rx, ry, 1)) + t, row by row of R
@@ -145,7 +148,8 @@ def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
     yp = z * (R[1, 0] * rx + R[1, 1] * ry + R[1, 2]) + t[1]
     zp = z * (R[2, 0] * rx + R[2, 1] * ry + R[2, 2]) + t[2]
     inv_z = np.where(zp > 1e-6, 1.0 / np.maximum(zp, f32(1e-6)), f32(np.nan)).astype(f32)
-    return fx * xp * inv_z + cx, fy * yp * inv_z + cy, zp
+    map_x, map_y = pinhole.project_inverse_depth(xp, yp, inv_z, fx, fy, cx, cy)
+    return map_x, map_y, zp
 
 
 def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenceSettings
@@ -153,7 +157,7 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
     """The two hypotheses for every pixel of `cur` against the earlier frame `prev`."""
     h, w = cur.depth.shape
     map_x, map_y, z_prev = rigid_flow(cur.depth, K, inv(prev.pose) @ cur.pose)
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    vv, uu = (c.astype(np.float32) for c in pinhole.pixel_grid(h, w))
     flow = np.hypot(map_x - uu, map_y - vv)
     inside = (map_x >= 0) & (map_x <= w - 1) & (map_y >= 0) & (map_y <= h - 1)
     warped = cv2.remap(prev.texture, map_x, map_y, cv2.INTER_LINEAR,

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from endomd_batch.config.models import TrackingSettings
+from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.procrustes import robust_procrustes
 from endomd_batch.matching.base import Matches
 
@@ -73,8 +74,8 @@ def sample_depth(view: DepthView, uv: np.ndarray, edge_rel_tol: float = 0.05
 def backproject(uv: np.ndarray, view: DepthView, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (N, 3) at pixels uv (bilinear depth, see sample_depth) and their validity."""
     z, ok = sample_depth(view, uv)
-    pts = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1)
-    return pts, ok
+    # K's own float64 scalars: the float32 match coordinates are lifted in float64
+    return pinhole.backproject(uv[:, 0], uv[:, 1], z, *pinhole.intrinsics_entries(K)), ok
 
 
 def overlap_count(cur: DepthView, ref: DepthView, T_cur_to_ref: np.ndarray, K: np.ndarray,
@@ -87,12 +88,12 @@ def overlap_count(cur: DepthView, ref: DepthView, T_cur_to_ref: np.ndarray, K: n
     ok = cur.valid[v, u]
     u, v = u[ok].astype(np.float64), v[ok].astype(np.float64)
     z = cur.depth[v.astype(np.intp), u.astype(np.intp)].astype(np.float64)
-    p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    intrinsics = pinhole.intrinsics_entries(K)
+    p = pinhole.backproject(u, v, z, *intrinsics)
     q = p @ T_cur_to_ref[:3, :3].T + T_cur_to_ref[:3, 3]
     front = q[:, 2] > 1e-6
     q = q[front]
-    ur = K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]
-    vr = K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]
+    ur, vr = pinhole.project(q[:, 0], q[:, 1], q[:, 2], *intrinsics)
     iu, iv = np.rint(ur).astype(np.intp), np.rint(vr).astype(np.intp)
     inside = (iu >= 0) & (iv >= 0) & (iu < ref.depth.shape[1]) & (iv < ref.depth.shape[0])
     iu, iv, qz = iu[inside], iv[inside], q[inside, 2]
