@@ -70,3 +70,30 @@ def test_resolved_config_round_trips(tmp_path):
     p = tmp_path / "resolved.yaml"
     p.write_text(config_to_yaml(cfg))
     assert load_config(p) == cfg
+
+
+def test_every_section_is_on_one_base_beside_its_component_and_reexported():
+    import endomd_batch.config.models as models
+    from endomd_batch.config.models import DecompositionSettings, EndoMDConfig
+    from endomd_batch.settings_base import Section
+
+    home = {"ingest": "data", "matching": "matching", "tracking": "slam", "gate": "slam",
+            "memory": "slam", "mapping": "slam", "decomposition": "slam", "checkpoint": "slam",
+            "render": "splat", "field": "splat", "densify": "splat", "prune": "splat",
+            "evaluation": "evaluate", "export": "export"}
+    sections = {k: f.annotation for k, f in EndoMDConfig.model_fields.items() if k in home}
+    assert sections.keys() == home.keys()
+    nested = [DecompositionSettings.model_fields[k].annotation for k in ("lens_evidence", "field")]
+    for key, cls in [*sections.items(), ("decomposition", nested[0]), ("field", nested[1])]:
+        assert issubclass(cls, Section), key
+        assert cls.__module__.split(".")[1] == home[key], (key, cls.__module__)
+        assert getattr(models, cls.__name__) is cls  # still importable from config.models
+
+
+def test_every_section_validates_assignments():
+    cfg = load_config(None)
+    for section, key, bad in [("render", "tile_size_px", 1), ("field", "lr_colors", -1.0),
+                              ("prune", "min_opacity", 5.0), ("tracking", "huber_mm", 0.0),
+                              ("export", "voxel_mm", 0.0), ("evaluation", "ssim_window_px", 1)]:
+        with pytest.raises(ValueError, match=key):
+            setattr(getattr(cfg, section), key, bad)

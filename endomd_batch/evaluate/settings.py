@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from endomd_batch.settings_base import Section
 
 
-class EvaluationSettings(BaseModel):
+class EvaluationSettings(Section):
     """How `evaluate` computes its figures; nothing here changes what the SLAM does."""
-
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     lpips_weights: Path | None = Field(
         None,

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from endomd_batch.settings_base import Section
 
 
-class ExportSettings(BaseModel):
+class ExportSettings(Section):
     """TSDF fusion of the rendered static RGB-D at the reliable keyframes (design §4 mesh.ply)."""
-
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     mesh: bool = Field(True, description="Write mesh.ply (TSDF fusion of the static field).")
     voxel_mm: float = Field(

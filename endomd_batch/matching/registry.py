@@ -5,10 +5,10 @@ from __future__ import annotations
 
 from importlib.metadata import entry_points
 
-from endomd_batch.config.models import MatchingSettings
 from endomd_batch.errors import ConfigError
 from endomd_batch.matching.base import Matcher
 from endomd_batch.matching.dis import DISMatcher
+from endomd_batch.matching.settings import MatchingSettings
 
 
 def _dis(s: MatchingSettings) -> Matcher:

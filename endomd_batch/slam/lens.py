@@ -41,9 +41,9 @@ import cv2
 import numpy as np
 import torch
 
-from endomd_batch.config.models import LensEvidenceSettings
 from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.se3 import inv
+from endomd_batch.slam.lens_settings import LensEvidenceSettings
 
 _LOG_EPS = 1.0 / 255.0  # one grey level: keeps log() finite on black pixels
 

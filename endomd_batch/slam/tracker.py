@@ -24,10 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from endomd_batch.config.models import TrackingSettings
 from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.procrustes import robust_procrustes
 from endomd_batch.matching.base import Matches
+from endomd_batch.slam.settings import TrackingSettings
 
 
 @dataclass(frozen=True)

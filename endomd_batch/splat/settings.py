@@ -8,13 +8,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from endomd_batch.settings_base import Section
 
 
-class RenderSettings(BaseModel):
+class RenderSettings(Section):
     """How Gaussians are projected and composited (paper sec. 3.2; 3DGS EWA splatting)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     backend: Literal["auto", "torch", "cpp", "gsplat"] = Field(
         "auto",
@@ -114,10 +114,8 @@ class RenderSettings(BaseModel):
     )
 
 
-class FieldSettings(BaseModel):
+class FieldSettings(Section):
     """Parameterisation of a Gaussian field and its Adam optimiser."""
-
-    model_config = ConfigDict(extra="forbid")
 
     isotropic: bool = Field(
         True,
@@ -136,10 +134,8 @@ class FieldSettings(BaseModel):
     adam_eps: float = Field(1.0e-15, gt=0, description="Adam denominator epsilon.")
 
 
-class DensifySettings(BaseModel):
+class DensifySettings(Section):
     """Adding Gaussians from an RGB-D frame where the map does not explain it."""
-
-    model_config = ConfigDict(extra="forbid")
 
     silhouette_max: float = Field(
         0.5, ge=0, le=1,
@@ -173,10 +169,8 @@ class DensifySettings(BaseModel):
     )
 
 
-class PruneSettings(BaseModel):
+class PruneSettings(Section):
     """Removing Gaussians that no longer contribute or have grown implausibly large."""
-
-    model_config = ConfigDict(extra="forbid")
 
     min_opacity: float = Field(
         0.005, ge=0, lt=1, description="Gaussians with opacity below this are removed."
