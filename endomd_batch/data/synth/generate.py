@@ -128,59 +128,9 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
     writer.check_replaceable(out_root, spec.name)
 
     scene = build_scene(spec)
-    renderer = Renderer(scene.colon, scene.texture, intr, spec.specular)
-    view = renderer.view
-    envelope = flush_envelope(scene.flushes, spec.frames)
-    root = np.random.default_rng(spec.seed)
-    r_noise, r_fx = root.spawn(9)[7:9]
-    noise_rngs = r_noise.spawn(spec.frames)
-    fx_rngs = r_fx.spawn(spec.frames)
-    sigma = spec.noise_sigma / 255.0
-    occlusion = writer.png_bytes(np.zeros((spec.height, spec.width), np.uint8))
-    n_view = float(view.sum())
-
+    frames = _FrameMaker.of(spec, scene, Renderer(scene.colon, scene.texture, intr, spec.specular))
     with writer.staging(out_root, spec.name) as (seq_dir, gt_dir):
         writer.make_frame_dirs(seq_dir, gt_dir)
-
-        def frame(i: int) -> tuple[int, float, float]:
-            # the ray caster holds the GIL but runs on all cores itself
-            rendered = renderer.render(scene.poses[i])
-            img = rendered.image
-            if sigma > 0:  # uniform noise of std σ (the shape does not matter, its cost does)
-                noise = noise_rngs[i].random(img.shape, dtype=np.float32)
-                noise -= 0.5
-                img += noise * (sigma * np.sqrt(12.0, dtype=np.float32))
-            img[~view] = 0.0
-            clean = _to_u8(img)
-            depth = rendered.depth_mm
-            rgb = clean
-            drop = debris = None
-            alive = [b for b in scene.blobs if b.active(i)]
-            if alive or envelope[i] > 0:
-                deg = clean.astype(np.float32) * (1.0 / 255.0)
-                if alive:
-                    lens = apply_lens(deg, depth, alive, i, view, spec.depth_corruption)
-                    deg, depth = lens.image, lens.depth_mm
-                    drop, debris = lens.drop_mask, lens.debris_mask
-                    depth[~view] = 0.0
-                if envelope[i] > 0:
-                    deg = apply_flush(deg, float(envelope[i]), fx_rngs[i])
-                deg[~view] = 0.0
-                rgb = _to_u8(deg)
-            mask = np.zeros((spec.height, spec.width), np.uint8)
-            if drop is not None:
-                mask[drop | debris] = 255
-            paths = writer.frame_paths(seq_dir, gt_dir, i)
-            clean_png = writer.png_bytes(clean)
-            paths["rgb"].write_bytes(clean_png if rgb is clean else writer.png_bytes(rgb))
-            paths["depth"].write_bytes(writer.depth_tiff_bytes(writer.encode_depth(depth)))
-            paths["occlusion"].write_bytes(occlusion)
-            paths["transient"].write_bytes(writer.png_bytes(mask))
-            paths["clean"].write_bytes(clean_png)
-            fd = float(drop.sum()) / n_view if drop is not None else 0.0
-            fb = float(debris.sum()) / n_view if debris is not None else 0.0
-            return int(envelope[i] > 0), fd, fb
-
         gt_files = [
             (seq_dir / "pose.txt", "".join(writer.pose_line(p) + "\n" for p in scene.poses)),
             (gt_dir / "spec.yaml", spec.to_yaml()),
@@ -190,10 +140,11 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
         with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
             # the mesh is independent of the frames: write it while they render
             mesh_job = pool.submit(_write_mesh, gt_dir / "mesh.ply", scene.colon, scene.texture)
+            write = lambda i: frames.write(i, seq_dir, gt_dir)  # noqa: E731
             if workers > 1:
-                labels = list(pool.map(frame, range(spec.frames)))
+                labels = list(pool.map(write, range(spec.frames)))
             else:
-                labels = [frame(i) for i in range(spec.frames)]
+                labels = [write(i) for i in range(spec.frames)]
             mesh_job.result()
         lines = ["frame,flush,drop_fraction,debris_fraction"]
         lines += [f"{i},{f},{d:.6f},{b:.6f}" for i, (f, d, b) in enumerate(labels)]
@@ -210,6 +161,86 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
         speed_median_mm=med, speed_max_mm=float(speeds.max()) if len(speeds) else 0.0,
         path_length_mm=float(speeds.sum()), seconds=time.perf_counter() - t0,
     )
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """One frame's images: the clean render and what the degraded camera recorded."""
+
+    clean: np.ndarray  # (H, W, 3) uint8, noisy but not degraded
+    rgb: np.ndarray  # (H, W, 3) uint8 as recorded (`clean` itself when nothing degrades it)
+    depth_mm: np.ndarray  # (H, W) float64, corrupted under the lens where the spec says so
+    drop: np.ndarray | None  # (H, W) bool lens masks, None while no blob is alive
+    debris: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _FrameMaker:
+    """Renders, degrades and writes frame i; what every frame shares is built once (`of`), and
+    each frame draws from its own child generators, so threads may run frames in any order."""
+
+    spec: SynthSpec
+    scene: _Scene
+    renderer: Renderer
+    envelope: np.ndarray  # (frames,) flush strength
+    noise_rngs: list[np.random.Generator]
+    flush_rngs: list[np.random.Generator]
+    occlusion_png: bytes  # the (empty) occlusion mask, the same for every frame
+    n_view: float  # pixels inside the scope's view (the labels' denominator)
+
+    @classmethod
+    def of(cls, spec: SynthSpec, scene: _Scene, renderer: Renderer) -> _FrameMaker:
+        # the last two of build_scene's nine child streams: sensor noise and flush effects
+        r_noise, r_fx = np.random.default_rng(spec.seed).spawn(9)[7:9]
+        return cls(spec, scene, renderer, flush_envelope(scene.flushes, spec.frames),
+                   r_noise.spawn(spec.frames), r_fx.spawn(spec.frames),
+                   writer.png_bytes(np.zeros((spec.height, spec.width), np.uint8)),
+                   float(renderer.view.sum()))
+
+    def make(self, i: int) -> _Frame:
+        # the ray caster holds the GIL but runs on all cores itself
+        rendered = self.renderer.render(self.scene.poses[i])
+        view = self.renderer.view
+        img = rendered.image
+        sigma = self.spec.noise_sigma / 255.0
+        if sigma > 0:  # uniform noise of std σ (the shape does not matter, its cost does)
+            noise = self.noise_rngs[i].random(img.shape, dtype=np.float32)
+            noise -= 0.5
+            img += noise * (sigma * np.sqrt(12.0, dtype=np.float32))
+        img[~view] = 0.0
+        clean = _to_u8(img)
+        depth = rendered.depth_mm
+        alive = [b for b in self.scene.blobs if b.active(i)]
+        if not (alive or self.envelope[i] > 0):
+            return _Frame(clean, clean, depth, None, None)
+        deg = clean.astype(np.float32) * (1.0 / 255.0)
+        drop = debris = None
+        if alive:
+            lens = apply_lens(deg, depth, alive, i, view, self.spec.depth_corruption)
+            deg, depth = lens.image, lens.depth_mm
+            drop, debris = lens.drop_mask, lens.debris_mask
+            depth[~view] = 0.0
+        if self.envelope[i] > 0:
+            deg = apply_flush(deg, float(self.envelope[i]), self.flush_rngs[i])
+        deg[~view] = 0.0
+        return _Frame(clean, _to_u8(deg), depth, drop, debris)
+
+    def write(self, i: int, seq_dir: Path, gt_dir: Path) -> tuple[int, float, float]:
+        """Write frame i's files; returns its labels (flush, drop and debris share of the view)."""
+        f = self.make(i)
+        mask = np.zeros((self.spec.height, self.spec.width), np.uint8)
+        if f.drop is not None:
+            mask[f.drop | f.debris] = 255
+        paths = writer.frame_paths(seq_dir, gt_dir, i)
+        clean_png = writer.png_bytes(f.clean)
+        paths["rgb"].write_bytes(clean_png if f.rgb is f.clean else writer.png_bytes(f.rgb))
+        paths["depth"].write_bytes(writer.depth_tiff_bytes(writer.encode_depth(f.depth_mm)))
+        paths["occlusion"].write_bytes(self.occlusion_png)
+        paths["transient"].write_bytes(writer.png_bytes(mask))
+        paths["clean"].write_bytes(clean_png)
+        fd = float(f.drop.sum()) / self.n_view if f.drop is not None else 0.0
+        fb = float(f.debris.sum()) / self.n_view if f.debris is not None else 0.0
+        return int(self.envelope[i] > 0), fd, fb
 
 
 def _write_mesh(path: Path, colon: ColonMesh, texture: MucosaTexture) -> None:

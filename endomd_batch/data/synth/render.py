@@ -91,6 +91,26 @@ class Renderer:
     def render(self, c2w: np.ndarray, nthreads: int = 0, normals: bool = False) -> RenderedFrame:
         """Render at camera-to-world pose `c2w`; `nthreads` for the ray caster (0: all)."""
         h, w = self.intr.height, self.intr.width
+        t32, hit, attr = self._cast(c2w, nthreads)
+        nx, ny, nz = _camera_normals(c2w[:3, :3], attr)
+        col = _tone(self._radiance(t32, hit, attr, nx, ny, nz))
+        image = np.zeros((h * w, 3), np.float32)
+        image[self.index] = col.T
+        depth = np.zeros(h * w, np.float64)
+        depth[self.index] = t32.astype(np.float64) * self.ray_z
+        nrm_img = None
+        if normals:
+            nrm_img = np.zeros((h * w, 3), np.float32)
+            cam_n = np.stack([nx, ny, nz], axis=1)
+            cam_n[~hit] = 0.0
+            nrm_img[self.index] = cam_n
+            nrm_img = nrm_img.reshape(h, w, 3)
+        return RenderedFrame(image=image.reshape(h, w, 3), depth_mm=depth.reshape(h, w),
+                             normals=nrm_img)
+
+    def _cast(self, c2w: np.ndarray, nthreads: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ray parameter t of the hit (0: none), hit, (5, P) interpolated ℓ, arc, world normal)
+        of every in-view pixel's ray at pose `c2w`."""
         n = len(self.index)
         rot, origin = c2w[:3, :3], c2w[:3, 3]
         rays6 = np.empty((n, 6), np.float32)  # per call: render() may run in several threads
@@ -110,15 +130,12 @@ class Renderer:
         attr = np.take(self.attrs, tri[0], axis=0) * (1.0 - w1 - w2)
         attr += np.take(self.attrs, tri[1], axis=0) * w1
         attr += np.take(self.attrs, tri[2], axis=0) * w2
-        attr = np.ascontiguousarray(attr.T)  # (5, P): ℓ, arc, normal
-        # the normal, rotated to the camera frame: Rᵀ n
-        r32 = rot.astype(np.float32)
-        nx, ny, nz = (r32[0, i] * attr[2] + r32[1, i] * attr[3] + r32[2, i] * attr[4]
-                      for i in range(3))
-        inv_n = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
-        nx *= inv_n
-        ny *= inv_n
-        nz *= inv_n
+        return t32, hit, np.ascontiguousarray(attr.T)  # (5, P): ℓ, arc, normal
+
+    def _radiance(self, t32: np.ndarray, hit: np.ndarray, attr: np.ndarray, nx: np.ndarray,
+                  ny: np.ndarray, nz: np.ndarray) -> np.ndarray:
+        """(3, P) radiance of the hits: albedo × (Lambert + ambient)/d², plus the highlight."""
+        n = len(self.index)
         rx, ry, rz = self._rays32
         cos = np.clip(-(nx * rx + ny * ry + nz * rz) / self.ray_len, 0.0, 1.0)
         dist = np.maximum(t32 * self.ray_len, 1e-3)
@@ -135,21 +152,20 @@ class Renderer:
             c32 *= c32
             radiance += self.specular * irr * c32 * c8  # cos^40 (SPECULAR_EXPONENT)
         radiance[:, ~hit] = 0.0
-        col = _tone(radiance)
+        return radiance
 
-        image = np.zeros((h * w, 3), np.float32)
-        image[self.index] = col.T
-        depth = np.zeros(h * w, np.float64)
-        depth[self.index] = t32.astype(np.float64) * self.ray_z
-        nrm_img = None
-        if normals:
-            nrm_img = np.zeros((h * w, 3), np.float32)
-            cam_n = np.stack([nx, ny, nz], axis=1)
-            cam_n[~hit] = 0.0
-            nrm_img[self.index] = cam_n
-            nrm_img = nrm_img.reshape(h, w, 3)
-        return RenderedFrame(image=image.reshape(h, w, 3), depth_mm=depth.reshape(h, w),
-                             normals=nrm_img)
+
+def _camera_normals(rot: np.ndarray, attr: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The interpolated world normals (attr rows 2–4) rotated to the camera frame (Rᵀ n), unit."""
+    r32 = rot.astype(np.float32)
+    nx, ny, nz = (r32[0, i] * attr[2] + r32[1, i] * attr[3] + r32[2, i] * attr[4]
+                  for i in range(3))
+    inv_n = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
+    nx *= inv_n
+    ny *= inv_n
+    nz *= inv_n
+    return nx, ny, nz
 
 
 def _tone(radiance: np.ndarray) -> np.ndarray:
