@@ -92,3 +92,16 @@ def test_damaged_cache_is_rebuilt(clean_store, tmp_path):
     cm.match(imgs[0], imgs[1])
     assert cm.computed_pairs == 1
     cm.close()
+
+
+def test_every_dis_setting_keys_the_cache():
+    # the cache key is built from settings_dict: a constructor argument it left out would let a
+    # cache made with another value answer (every field but the name changes the matches)
+    import dataclasses
+
+    base = matcher_key(DISMatcher())
+    for f in dataclasses.fields(DISMatcher):
+        if not f.init or f.name == "name":
+            continue
+        other = "fast" if f.name == "preset" else type(f.default)(f.default * 2 + 1)
+        assert matcher_key(DISMatcher(**{f.name: other})) != base, f.name

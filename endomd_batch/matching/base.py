@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
@@ -58,3 +59,11 @@ def matcher_key(m: Matcher) -> str:
     """Identity of a matcher's outputs: its name and settings (the cache is keyed by it)."""
     blob = json.dumps({"name": m.name, "settings": m.settings_dict()}, sort_keys=True)
     return f"{m.name}-{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
+
+
+def init_settings(matcher: object, exclude: tuple[str, ...] = ()) -> dict:
+    """A dataclass matcher's constructor arguments (but `name` and `exclude`) as a dict: the
+    settings its outputs depend on, for `settings_dict` (so a new field cannot be forgotten)."""
+    skip = {"name", *exclude}
+    return {f.name: getattr(matcher, f.name) for f in dataclasses.fields(matcher)
+            if f.init and f.name not in skip}

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from endomd_batch.matching.base import Matches, MatchImage
+from endomd_batch.matching.base import Matches, MatchImage, init_settings
 
 _DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -38,16 +38,7 @@ class DISMatcher:
     _clahe: object = field(default=None, init=False, repr=False)
 
     def settings_dict(self) -> dict:
-        return {
-            "preset": self.preset,
-            "grid_step_px": self.grid_step_px,
-            "fb_max_px": self.fb_max_px,
-            "fb_sigma_px": self.fb_sigma_px,
-            "clahe_clip": self.clahe_clip,
-            "clahe_tiles": self.clahe_tiles,
-            "descriptor_cells": self.descriptor_cells,
-            "descriptor_bins": self.descriptor_bins,
-        }
+        return init_settings(self)
 
     def _grey(self, rgb: np.ndarray) -> np.ndarray:
         g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
