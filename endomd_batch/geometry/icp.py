@@ -12,7 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from endomd_batch.geometry import pinhole
+from endomd_batch.geometry.procrustes import MIN_PAIRS_FOR_POSE
 from endomd_batch.geometry.se3 import exp_so3, from_rt
+
+# The pair distance gate shrinks by this factor per step (coarse to fine) down to a floor of
+# this many inlier thresholds, so pairs still off by a few residuals keep pulling.
+_GATE_SHRINK = 0.8
+_GATE_FLOOR_INLIERS = 3
 
 
 @dataclass(frozen=True)
@@ -31,7 +37,15 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def normals_from_points(P: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel normals from central differences of the point map; invalid at edges/holes."""
+    """Per-pixel normals from central differences of the point map; invalid at edges/holes.
+
+    Not `splat.render.depth_normals` (one-sided differences 2 px apart toward the flatter side,
+    float32 torch, for the light's shading): a point-to-plane pair needs a plane that fits the
+    surface on both sides of the pixel, so a pixel with any of its four neighbours missing gets
+    no normal (no pair) rather than a one-sided one, in float64 like the rest of the solve.
+    Using the shading estimator here would change every ICP result (relocalization against the
+    map), so the two stay apart.
+    """
     dx = np.zeros_like(P)
     dy = np.zeros_like(P)
     dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
@@ -75,7 +89,7 @@ def icp_point_to_plane(
     n_pairs = n_inliers = n_overlap = 0
     for it in range(iterations + 1):
         q = src_pts @ T[:3, :3].T + T[:3, 3]
-        front = q[:, 2] > 1e-6
+        front = q[:, 2] > pinhole.MIN_Z_MM
         uf, vf = pinhole.project(q[:, 0], q[:, 1], np.where(front, q[:, 2], 1), *intrinsics)
         u, v = np.rint(uf).astype(np.intp), np.rint(vf).astype(np.intp)
         inside = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
@@ -91,7 +105,7 @@ def icp_point_to_plane(
         n_pairs = int(close.sum())
         n_inliers = int((close & (np.abs(r) < inlier_mm)).sum())
         res_used = r[close]
-        if it == iterations or n_pairs < 6:
+        if it == iterations or n_pairs < MIN_PAIRS_FOR_POSE:
             break
         A = np.concatenate([np.cross(qi[close], n_ref[close]), n_ref[close]], 1)
         b = -r[close]
@@ -100,6 +114,6 @@ def icp_point_to_plane(
         H = (A * wts[:, None]).T @ A + 1e-9 * np.eye(6)
         x = np.linalg.solve(H, (A * wts[:, None]).T @ b)
         T = from_rt(exp_so3(x[:3]), x[3:]) @ T
-        dist = max(inlier_mm * 3, dist * 0.8)
+        dist = max(inlier_mm * _GATE_FLOOR_INLIERS, dist * _GATE_SHRINK)
     rmse = float(np.sqrt(np.mean(res_used**2))) if res_used.size else float("inf")
     return IcpResult(T, n_pairs, n_inliers, n_overlap, rmse)

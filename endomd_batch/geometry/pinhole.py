@@ -14,6 +14,10 @@ from typing import Any
 import numpy as np
 import torch
 
+# A camera-frame point is in front of the camera when its z exceeds this (mm): far below any
+# depth an endoscope measures (≥ 1 mm), so it only keeps a division by z finite.
+MIN_Z_MM = 1e-6
+
 
 def _stack(parts: list[Any]) -> Any:
     if isinstance(parts[0], torch.Tensor):

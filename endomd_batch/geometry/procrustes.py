@@ -8,6 +8,10 @@ import numpy as np
 
 from endomd_batch.geometry.se3 import from_rt
 
+# Fewest 3-D pairs a pose is solved from: a rigid motion has six degrees of freedom, and three
+# pairs (the closed form's minimum) leave a solve whose robust reweighting cannot reject one.
+MIN_PAIRS_FOR_POSE = 6
+
 
 def weighted_procrustes(
     A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None, with_scale: bool = False

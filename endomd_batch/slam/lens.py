@@ -46,6 +46,12 @@ from endomd_batch.geometry.se3 import inv
 from endomd_batch.slam.lens_settings import LensEvidenceSettings
 
 _LOG_EPS = 1.0 / 255.0  # one grey level: keeps log() finite on black pixels
+# A pixel whose frame evidence leans this far toward "scene" (half a unit of the NCC difference,
+# averaged over its decisive pairs) is confirmed tissue for the retroactive clean-up
+SCENE_CONFIRMED_SCORE = -0.5
+# The depth is smooth around a pixel when its 3×3 neighbourhood spans at most
+# occlusion_rel_tol of its depth (the free-space test is trusted only there)
+_SMOOTH_DEPTH_KERNEL = np.ones((3, 3), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -147,7 +153,8 @@ def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
     xp = z * (R[0, 0] * rx + R[0, 1] * ry + R[0, 2]) + t[0]
     yp = z * (R[1, 0] * rx + R[1, 1] * ry + R[1, 2]) + t[1]
     zp = z * (R[2, 0] * rx + R[2, 1] * ry + R[2, 2]) + t[2]
-    inv_z = np.where(zp > 1e-6, 1.0 / np.maximum(zp, f32(1e-6)), f32(np.nan)).astype(f32)
+    min_z = pinhole.MIN_Z_MM
+    inv_z = np.where(zp > min_z, 1.0 / np.maximum(zp, f32(min_z)), f32(np.nan)).astype(f32)
     map_x, map_y = pinhole.project_inverse_depth(xp, yp, inv_z, fx, fy, cx, cy)
     return map_x, map_y, zp
 
@@ -168,7 +175,7 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
     seen_depth = cv2.remap(prev.depth.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    tol = s.occlusion_rel_tol * np.maximum(z_prev, 1e-6)
+    tol = s.occlusion_rel_tol * np.maximum(z_prev, pinhole.MIN_Z_MM)
     visible = np.abs(seen_depth - z_prev) <= tol
     landed = cur.valid & inside & seen_valid & np.isfinite(map_x)
     warp_ok = landed & visible
@@ -236,7 +243,7 @@ class LensEvidence:
               pose: np.ndarray) -> LensFrame:
         tex = texture_image(rgb, self.s.highpass_sigma_px)
         depth = np.asarray(depth, np.float32)
-        k3 = np.ones((3, 3), np.uint8)
+        k3 = _SMOOTH_DEPTH_KERNEL
         spread = cv2.dilate(depth, k3) - cv2.erode(depth, k3)
         return LensFrame(position, tex, depth, np.asarray(valid, bool),
                          np.asarray(pose, np.float64), PatchStats.of(tex, self.s.patch_px),
@@ -287,7 +294,7 @@ class LensEvidence:
         # neither hypothesis explains the patch in any usable pair: untrusted; explained: trusted
         fail = any_fail & ~decided
         self.fail_log_odds += beta * (fail.astype(np.float32) - decided.astype(np.float32))
-        return decided & (score <= -0.5)
+        return decided & (score <= SCENE_CONFIRMED_SCORE)
 
     def _maps(self, confirmed: np.ndarray) -> LensMaps:
         s = self.s

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from endomd_batch.geometry import pinhole
-from endomd_batch.geometry.procrustes import robust_procrustes
+from endomd_batch.geometry.procrustes import MIN_PAIRS_FOR_POSE, robust_procrustes
 from endomd_batch.matching.base import Matches
 from endomd_batch.slam.settings import TrackingSettings
 
@@ -49,7 +49,13 @@ class TrackResult:
     solved: bool  # False when too few pairs to solve (T is the identity then)
 
 
-def sample_depth(view: DepthView, uv: np.ndarray, edge_rel_tol: float = 0.05
+# A match's four depth neighbours (one pixel apart) must agree within this fraction of the
+# nearest: on a wall they differ far less, across a fold's silhouette by more, and a point
+# interpolated across that step would lie on neither surface.
+DEPTH_EDGE_REL_TOL = 0.05
+
+
+def sample_depth(view: DepthView, uv: np.ndarray, edge_rel_tol: float = DEPTH_EDGE_REL_TOL
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Depth at sub-pixel positions: bilinear where the 4 neighbours are valid and agree within
     `edge_rel_tol`, else invalid (a match on a depth edge has no well-defined 3-D point)."""
@@ -91,7 +97,7 @@ def overlap_count(cur: DepthView, ref: DepthView, T_cur_to_ref: np.ndarray, K: n
     intrinsics = pinhole.intrinsics_entries(K)
     p = pinhole.backproject(u, v, z, *intrinsics)
     q = p @ T_cur_to_ref[:3, :3].T + T_cur_to_ref[:3, 3]
-    front = q[:, 2] > 1e-6
+    front = q[:, 2] > pinhole.MIN_Z_MM
     q = q[front]
     ur, vr = pinhole.project(q[:, 0], q[:, 1], q[:, 2], *intrinsics)
     iu, iv = np.rint(ur).astype(np.intp), np.rint(vr).astype(np.intp)
@@ -130,7 +136,7 @@ def track(
     settings: TrackingSettings,
     grid_step_px: int,
     transient_alpha: np.ndarray | None = None,
-    min_pairs: int = 6,
+    min_pairs: int = MIN_PAIRS_FOR_POSE,
 ) -> TrackResult:
     """Solve T_tk from matches current → reference and report ρ_t and N_valid (Eq. 1–3)."""
     A, ok_a = backproject(matches.uv_cur, cur, K)

@@ -127,6 +127,10 @@ def depth_normals(depth_z: torch.Tensor, camera: Camera, step_px: int = 2,
     tilt the wall beside it. Zero where the pixel or both neighbours along an axis have no depth,
     and where even the flatter side gives |cos θ| < `min_cos` against the viewing ray: a surface
     that steep is an occlusion edge, not a wall whose shading can be trusted.
+
+    Not `geometry.icp.normals_from_points` (central differences, float64 numpy, no normal
+    unless all four neighbours have depth): shading wants a normal up to a fold's silhouette,
+    ICP wants none there. Sharing one estimator would change the ICP's or the shading's numbers.
     """
     z = depth_z.detach()
     h, w = z.shape
