@@ -73,6 +73,7 @@ def test_resolved_config_round_trips(tmp_path):
 
 
 def test_every_section_is_on_one_base_beside_its_component_and_reexported():
+    import endomd_batch.config as config
     import endomd_batch.config.models as models
     from endomd_batch.config.models import DecompositionSettings, EndoMDConfig
     from endomd_batch.settings_base import Section
@@ -88,6 +89,7 @@ def test_every_section_is_on_one_base_beside_its_component_and_reexported():
         assert issubclass(cls, Section), key
         assert cls.__module__.split(".")[1] == home[key], (key, cls.__module__)
         assert getattr(models, cls.__name__) is cls  # still importable from config.models
+        assert getattr(config, cls.__name__) is cls  # … and from config
 
 
 def test_every_section_validates_assignments():
