@@ -18,6 +18,13 @@ from endomd_batch.errors import InputError
 from endomd_batch.geometry import pinhole as pinhole_model
 from endomd_batch.geometry.camera import Camera
 
+# fit_pinhole bisects the focal length (px) between 64 × the image's larger side (a view under
+# 1° wide: surely inside the valid source) and almost zero; 60 halvings shrink that interval to
+# about float64 resolution.
+_NARROWEST_FOCAL_PER_PX = 64.0
+_WIDEST_FOCAL_PX = 1e-3
+_BISECTION_STEPS = 60
+
 
 def _target_pixels(width: int, height: int, border_only: bool) -> tuple[np.ndarray, np.ndarray]:
     if border_only:
@@ -61,14 +68,14 @@ def fit_pinhole(
         su, sv, ok = _source_coords(omni, pin, u, v)
         return bool(_inside(omni, su, sv, ok, valid_src, margin_px).all())
 
-    hi = float(max(width, height)) * 64.0  # a very narrow view: surely inside
+    hi = float(max(width, height)) * _NARROWEST_FOCAL_PER_PX
     if not fits(hi):
         raise InputError(
             "the valid image region is too small to fit a pinhole view (check the intrinsics "
             "and the corner mask)"
         )
-    lo = 1e-3
-    for _ in range(60):
+    lo = _WIDEST_FOCAL_PX
+    for _ in range(_BISECTION_STEPS):
         mid = 0.5 * (lo + hi)
         if fits(mid):
             hi = mid
