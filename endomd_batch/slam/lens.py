@@ -41,10 +41,17 @@ import cv2
 import numpy as np
 import torch
 
-from endomd_batch.config.models import LensEvidenceSettings
+from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.se3 import inv
+from endomd_batch.slam.lens_settings import LensEvidenceSettings
 
 _LOG_EPS = 1.0 / 255.0  # one grey level: keeps log() finite on black pixels
+# A pixel whose frame evidence leans this far toward "scene" (half a unit of the NCC difference,
+# averaged over its decisive pairs) is confirmed tissue for the retroactive clean-up
+SCENE_CONFIRMED_SCORE = -0.5
+# The depth is smooth around a pixel when its 3×3 neighbourhood spans at most
+# occlusion_rel_tol of its depth (the free-space test is trusted only there)
+_SMOOTH_DEPTH_KERNEL = np.ones((3, 3), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -135,17 +142,21 @@ def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
     earlier camera's (T_{t−k}^{-1} T_t)."""
     h, w = depth.shape
     f32 = np.float32
-    fx, fy, cx, cy = (f32(K[0, 0]), f32(K[1, 1]), f32(K[0, 2]), f32(K[1, 2]))
-    rx = (np.arange(w, dtype=f32)[None, :] - cx) / fx  # x/z of each pixel's ray
-    ry = (np.arange(h, dtype=f32)[:, None] - cy) / fy
+    # float32 intrinsics: the whole flow is computed in float32 (cv2.remap's map type)
+    fx, fy, cx, cy = (f32(k) for k in pinhole.intrinsics_entries(K))
+    # x/z, y/z of each pixel's ray, as a (1, W) row and an (H, 1) column
+    rx, ry = pinhole.ray_xy(np.arange(w, dtype=f32)[None, :], np.arange(h, dtype=f32)[:, None],
+                            fx, fy, cx, cy)
     z = np.asarray(depth, f32)
     R, t = cur_to_prev[:3, :3].astype(f32), cur_to_prev[:3, 3].astype(f32)
     # R (z·(rx, ry, 1)) + t, row by row of R
     xp = z * (R[0, 0] * rx + R[0, 1] * ry + R[0, 2]) + t[0]
     yp = z * (R[1, 0] * rx + R[1, 1] * ry + R[1, 2]) + t[1]
     zp = z * (R[2, 0] * rx + R[2, 1] * ry + R[2, 2]) + t[2]
-    inv_z = np.where(zp > 1e-6, 1.0 / np.maximum(zp, f32(1e-6)), f32(np.nan)).astype(f32)
-    return fx * xp * inv_z + cx, fy * yp * inv_z + cy, zp
+    min_z = pinhole.MIN_Z_MM
+    inv_z = np.where(zp > min_z, 1.0 / np.maximum(zp, f32(min_z)), f32(np.nan)).astype(f32)
+    map_x, map_y = pinhole.project_inverse_depth(xp, yp, inv_z, fx, fy, cx, cy)
+    return map_x, map_y, zp
 
 
 def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenceSettings
@@ -153,7 +164,7 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
     """The two hypotheses for every pixel of `cur` against the earlier frame `prev`."""
     h, w = cur.depth.shape
     map_x, map_y, z_prev = rigid_flow(cur.depth, K, inv(prev.pose) @ cur.pose)
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    vv, uu = (c.astype(np.float32) for c in pinhole.pixel_grid(h, w))
     flow = np.hypot(map_x - uu, map_y - vv)
     inside = (map_x >= 0) & (map_x <= w - 1) & (map_y >= 0) & (map_y <= h - 1)
     warped = cv2.remap(prev.texture, map_x, map_y, cv2.INTER_LINEAR,
@@ -164,7 +175,7 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
     seen_depth = cv2.remap(prev.depth.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    tol = s.occlusion_rel_tol * np.maximum(z_prev, 1e-6)
+    tol = s.occlusion_rel_tol * np.maximum(z_prev, pinhole.MIN_Z_MM)
     visible = np.abs(seen_depth - z_prev) <= tol
     landed = cur.valid & inside & seen_valid & np.isfinite(map_x)
     warp_ok = landed & visible
@@ -232,7 +243,7 @@ class LensEvidence:
               pose: np.ndarray) -> LensFrame:
         tex = texture_image(rgb, self.s.highpass_sigma_px)
         depth = np.asarray(depth, np.float32)
-        k3 = np.ones((3, 3), np.uint8)
+        k3 = _SMOOTH_DEPTH_KERNEL
         spread = cv2.dilate(depth, k3) - cv2.erode(depth, k3)
         return LensFrame(position, tex, depth, np.asarray(valid, bool),
                          np.asarray(pose, np.float64), PatchStats.of(tex, self.s.patch_px),
@@ -283,7 +294,7 @@ class LensEvidence:
         # neither hypothesis explains the patch in any usable pair: untrusted; explained: trusted
         fail = any_fail & ~decided
         self.fail_log_odds += beta * (fail.astype(np.float32) - decided.astype(np.float32))
-        return decided & (score <= -0.5)
+        return decided & (score <= SCENE_CONFIRMED_SCORE)
 
     def _maps(self, confirmed: np.ndarray) -> LensMaps:
         s = self.s

@@ -24,9 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from endomd_batch.config.models import TrackingSettings
-from endomd_batch.geometry.procrustes import robust_procrustes
+from endomd_batch.geometry import pinhole
+from endomd_batch.geometry.procrustes import MIN_PAIRS_FOR_POSE, robust_procrustes
 from endomd_batch.matching.base import Matches
+from endomd_batch.slam.settings import TrackingSettings
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,13 @@ class TrackResult:
     solved: bool  # False when too few pairs to solve (T is the identity then)
 
 
-def sample_depth(view: DepthView, uv: np.ndarray, edge_rel_tol: float = 0.05
+# A match's four depth neighbours (one pixel apart) must agree within this fraction of the
+# nearest: on a wall they differ far less, across a fold's silhouette by more, and a point
+# interpolated across that step would lie on neither surface.
+DEPTH_EDGE_REL_TOL = 0.05
+
+
+def sample_depth(view: DepthView, uv: np.ndarray, edge_rel_tol: float = DEPTH_EDGE_REL_TOL
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Depth at sub-pixel positions: bilinear where the 4 neighbours are valid and agree within
     `edge_rel_tol`, else invalid (a match on a depth edge has no well-defined 3-D point)."""
@@ -73,8 +80,8 @@ def sample_depth(view: DepthView, uv: np.ndarray, edge_rel_tol: float = 0.05
 def backproject(uv: np.ndarray, view: DepthView, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (N, 3) at pixels uv (bilinear depth, see sample_depth) and their validity."""
     z, ok = sample_depth(view, uv)
-    pts = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1)
-    return pts, ok
+    # K's own float64 scalars: the float32 match coordinates are lifted in float64
+    return pinhole.backproject(uv[:, 0], uv[:, 1], z, *pinhole.intrinsics_entries(K)), ok
 
 
 def overlap_count(cur: DepthView, ref: DepthView, T_cur_to_ref: np.ndarray, K: np.ndarray,
@@ -87,12 +94,12 @@ def overlap_count(cur: DepthView, ref: DepthView, T_cur_to_ref: np.ndarray, K: n
     ok = cur.valid[v, u]
     u, v = u[ok].astype(np.float64), v[ok].astype(np.float64)
     z = cur.depth[v.astype(np.intp), u.astype(np.intp)].astype(np.float64)
-    p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    intrinsics = pinhole.intrinsics_entries(K)
+    p = pinhole.backproject(u, v, z, *intrinsics)
     q = p @ T_cur_to_ref[:3, :3].T + T_cur_to_ref[:3, 3]
-    front = q[:, 2] > 1e-6
+    front = q[:, 2] > pinhole.MIN_Z_MM
     q = q[front]
-    ur = K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]
-    vr = K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]
+    ur, vr = pinhole.project(q[:, 0], q[:, 1], q[:, 2], *intrinsics)
     iu, iv = np.rint(ur).astype(np.intp), np.rint(vr).astype(np.intp)
     inside = (iu >= 0) & (iv >= 0) & (iu < ref.depth.shape[1]) & (iv < ref.depth.shape[0])
     iu, iv, qz = iu[inside], iv[inside], q[inside, 2]
@@ -129,7 +136,7 @@ def track(
     settings: TrackingSettings,
     grid_step_px: int,
     transient_alpha: np.ndarray | None = None,
-    min_pairs: int = 6,
+    min_pairs: int = MIN_PAIRS_FOR_POSE,
 ) -> TrackResult:
     """Solve T_tk from matches current → reference and report ρ_t and N_valid (Eq. 1–3)."""
     A, ok_a = backproject(matches.uv_cur, cur, K)
