@@ -35,7 +35,6 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import load_config
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.data.ingest import ingest_sequence
@@ -45,6 +44,7 @@ from endomd_batch.evaluate.renders import StaticRenderer
 from endomd_batch.evaluate.sequence import evaluate_sequence
 from endomd_batch.export.exr import mask_name, read_exr_channels
 from endomd_batch.export.tum import read_tum
+from endomd_batch.job.slam_stage import run_slam_stage
 from endomd_batch.splat.ply import read_ply
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -26,7 +26,6 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.data.ingest import ingest_sequence
@@ -34,6 +33,7 @@ from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.evaluate.trajectory import ate_rmse_mm, position_errors_mm
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import read_tum
+from endomd_batch.job.slam_stage import run_slam_stage
 
 REPO = Path(__file__).resolve().parents[1]
 SEQUENCES = [

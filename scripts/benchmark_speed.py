@@ -39,9 +39,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def child(args: argparse.Namespace) -> None:
     import torch
 
-    from endomd_batch.batch.slam_stage import run_slam_stage
     from endomd_batch.config import load_config
     from endomd_batch.export.frames_csv import read_frames_csv
+    from endomd_batch.job.slam_stage import run_slam_stage
 
     overrides = [f"device={args.device}", *args.set, f"render.backend={args.backend}"]
     if args.iterations is not None:

@@ -87,10 +87,10 @@ def main() -> None:
 
     import torch
 
-    from endomd_batch.batch.slam_stage import run_slam_stage
     from endomd_batch.config import load_config
     from endomd_batch.data.ingest import ingest_sequence
     from endomd_batch.data.synth import SynthSpec, generate_sequence
+    from endomd_batch.job.slam_stage import run_slam_stage
 
     cfg = load_config(args.config, list(args.set))
     acc: dict = defaultdict(float)

@@ -2,10 +2,10 @@
 
 from pathlib import Path
 
-from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import IngestSettings, config_to_yaml, load_config
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
+from endomd_batch.job.slam_stage import run_slam_stage
 
 OVERRIDES = ["device=cpu", "mapping.iterations=2", "render.backend=torch",
              "ingest.width_px=84", "ingest.height_px=67"]

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from endomd_batch.batch.checkpoints import CHECKPOINT_DIR
-from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.export.exr import read_alpha_exr
 from endomd_batch.export.transient import RENDERS_NAME, read_transient_renders
 from endomd_batch.export.tum import read_tum
+from endomd_batch.job.slam_stage import run_slam_stage
+from endomd_batch.outputs_contract import CHECKPOINT_DIR
 from endomd_batch.splat.ply import read_ply
 
 pytestmark = pytest.mark.slow

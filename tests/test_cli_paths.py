@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from seqfactory import write_plane_sequence
 
-from endomd_batch.cli.app import main
+from endomd_batch.cli.main import main
 from endomd_batch.config import IngestSettings
 from endomd_batch.data.ingest import ingest_sequence
 

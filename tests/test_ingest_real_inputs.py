@@ -96,10 +96,10 @@ def test_a_subsampled_folder_runs_end_to_end_with_original_indices(tmp_path):
     ground truth trajectory and the transient EXR names all carry the original indices."""
     from evaluate_helpers import OVERRIDES
 
-    from endomd_batch.batch.slam_stage import run_slam_stage
     from endomd_batch.config import load_config
     from endomd_batch.data.synth import SynthSpec, generate_sequence
     from endomd_batch.export.tum import read_tum
+    from endomd_batch.job.slam_stage import run_slam_stage
 
     generate_sequence(tmp_path / "data", SynthSpec(name="sub", frames=16, width=200, height=160,
                                                    seed=5, flush_count=1, flush_frames=3))

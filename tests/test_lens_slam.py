@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.export.exr import read_exr_channels
 from endomd_batch.export.frames_csv import read_frames_csv
+from endomd_batch.job.slam_stage import run_slam_stage
 from endomd_batch.splat.ply import read_ply
 
 pytestmark = pytest.mark.slow

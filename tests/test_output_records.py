@@ -15,7 +15,8 @@ import pytest
 from cohortfactory import assert_same_outputs, make_dataset, write_cohort
 
 from endomd_batch.batch.ledger import SCHEMA_VERSION, Ledger, WorkerId
-from endomd_batch.batch.outputs import OutputRecord, file_sha256, record, verify, verify_cohort
+from endomd_batch.fingerprints import file_sha256
+from endomd_batch.job.records import OutputRecord, record, verify, verify_cohort
 
 ENV = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", COLUMNS="250")
 

@@ -63,9 +63,8 @@ def test_stages_rerun_only_when_their_inputs_or_settings_change(tmp_path):
     # `export` rebuilds the mesh from the saved state alone (no SLAM, no ledger needed)
     from typer.testing import CliRunner
 
-    from endomd_batch.cli.app import _register, app
+    from endomd_batch.cli.app import app
 
-    _register()
     before = (out / "mesh.ply").read_bytes()
     slam_outputs = {n: (out / n).read_bytes() for n in ("trajectory.txt", "static_gaussians.ply")}
     r = CliRunner().invoke(app, ["export", str(root), "--set", "export.voxel_mm=2",
@@ -87,7 +86,7 @@ def test_a_damaged_matcher_cache_is_dropped_and_a_sound_one_kept(tmp_path):
     import h5py
     import numpy as np
 
-    from endomd_batch.batch.stages import drop_damaged_cache
+    from endomd_batch.job.stages import drop_damaged_cache
 
     path = tmp_path / "frames.matches.dis-x.h5"
     with h5py.File(path, "w") as f:
@@ -100,7 +99,7 @@ def test_a_damaged_matcher_cache_is_dropped_and_a_sound_one_kept(tmp_path):
 
 
 def test_partial_files_of_a_killed_attempt_are_swept(tmp_path):
-    from endomd_batch.batch.stages import sweep_partial_files
+    from endomd_batch.job.stages import sweep_partial_files
 
     (tmp_path / "checkpoints").mkdir()
     keep = [tmp_path / "mesh.ply", tmp_path / "checkpoints" / "000010.h5"]

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.data.ingest import ingest_sequence
@@ -14,6 +13,7 @@ from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.evaluate.trajectory import position_errors_mm
 from endomd_batch.export.frames_csv import COLUMNS, read_frames_csv
 from endomd_batch.export.tum import read_tum
+from endomd_batch.job.slam_stage import run_slam_stage
 from endomd_batch.matching.dis import DISMatcher
 from endomd_batch.slam.system import FramePath, SlamSystem
 from endomd_batch.splat.ply import read_ply

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from endomd_batch.batch.ledger import FAILED, FINISHED, LEDGER_NAME, Ledger
+from endomd_batch.batch.ledger import FAILED, FINISHED, Ledger
 from endomd_batch.batch.manifest import (
     Manifest,
     SequenceEntry,
@@ -21,7 +21,6 @@ from endomd_batch.batch.manifest import (
     resolve_sequences,
     sequence_dir,
 )
-from endomd_batch.batch.stages import FRAME_STORE_NAME, STAGES, JobSpec
 from endomd_batch.batch.workers import (
     Event,
     LocalExecutor,
@@ -32,8 +31,10 @@ from endomd_batch.batch.workers import (
 from endomd_batch.config import EndoMDConfig, load_config
 from endomd_batch.config.loader import deep_merge, parse_set_options
 from endomd_batch.errors import ConfigError
+from endomd_batch.job.spec import STAGES, JobSpec
+from endomd_batch.outputs_contract import LEDGER_NAME
 
-__all__ = ["FRAME_STORE_NAME", "STAGES", "RunOptions", "SequenceOutcome", "run_cohort"]
+__all__ = ["STAGES", "RunOptions", "SequenceOutcome", "run_cohort"]
 
 DEFAULT_RETRIES = 2
 

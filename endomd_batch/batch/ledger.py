@@ -27,11 +27,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from endomd_batch.batch.outputs import OutputRecord
 from endomd_batch.errors import EndoMDError, one_line
 from endomd_batch.faults import fault_point
+from endomd_batch.job.records import OutputRecord
+from endomd_batch.outputs_contract import LEDGER_NAME
 
-LEDGER_NAME = "ledger.sqlite"
 SCHEMA_VERSION = 3
 
 PENDING, RUNNING, DONE, FAILED, SKIPPED = "pending", "running", "done", "failed", "skipped"

@@ -15,16 +15,23 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict
 
-from endomd_batch.batch.workers import POLL_S, Event, WorkerPlan, record_result
+from endomd_batch.batch.ledger import WorkerId
+from endomd_batch.batch.workers import (
+    POLL_S,
+    Event,
+    WorkerPlan,
+    record_result,
+    set_thread_count,
+)
 from endomd_batch.errors import EndoMDError
+from endomd_batch.job.spec import JobResult, JobSpec
 
 
 def _task(spec: dict, device: str, recorded: dict, threads: int) -> dict:
     """Runs inside a Ray worker process: one job, its result as a plain dict."""
-    from endomd_batch.batch.stages import JobSpec, execute
-    from endomd_batch.batch.workers import set_thread_count
-
-    set_thread_count(threads)  # as the local workers do, so both give the same results
+    set_thread_count(threads)
+    from endomd_batch.job.stages import execute  # after the thread count: it loads torch
+  # as the local workers do, so both give the same results
     if device.startswith("cuda"):
         device = "cuda"  # Ray sets CUDA_VISIBLE_DEVICES to the GPU it granted
     return asdict(execute(JobSpec.from_dict(spec), device, recorded))
@@ -78,8 +85,6 @@ class RayExecutor:
 
     def run(self, ledger, run_id: str, seq_ids: list[str],
             on_event: Callable[[Event], None]) -> None:
-        from endomd_batch.batch.ledger import WorkerId
-
         ray = _import_ray()
         shutdown = self._init(ray)
         host, pid = socket.gethostname(), os.getpid()
@@ -132,8 +137,6 @@ class RayExecutor:
 
     @staticmethod
     def _record(ray, ledger, ref, claim, wid, on_event) -> None:
-        from endomd_batch.batch.stages import JobResult
-
         try:
             res = JobResult(**ray.get(ref))
         except ray.exceptions.RayError as exc:  # the task's worker died, or Ray failed it

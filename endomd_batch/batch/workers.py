@@ -21,9 +21,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from endomd_batch.batch.outputs import OutputRecord
-from endomd_batch.batch.stages import STAGES
+from endomd_batch.batch.ledger import Ledger, WorkerId
 from endomd_batch.errors import ConfigError, EndoMDError
+from endomd_batch.job.records import OutputRecord
+from endomd_batch.job.spec import STAGES, JobSpec
 
 POLL_S = 0.25
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -130,8 +131,6 @@ def record_result(ledger, claim, wid, res, ledger_s: float = 0.0) -> Event:
 def _watch(ledger_path: Path, wid, stale_after_s: float, heartbeat_s: float,
            parent_pid: int, stop: threading.Event) -> None:
     """Heartbeat the held job; exit at once when the parent is gone (no orphan workers)."""
-    from endomd_batch.batch.ledger import Ledger
-
     led = Ledger(ledger_path, stale_after_s)  # a connection of this thread's own
     while not stop.wait(heartbeat_s):
         if os.getppid() != parent_pid:
@@ -147,8 +146,7 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                 spawned_at: float) -> None:
     """The body of one worker process."""
     set_thread_count(plan.threads)
-    from endomd_batch.batch.ledger import Ledger, WorkerId
-    from endomd_batch.batch.stages import JobSpec, execute
+    from endomd_batch.job.stages import execute  # after the thread count: it loads torch
 
     path = Path(ledger_path)
     wid = WorkerId.this_process(f"{plan.name}-{os.getpid()}", plan.device)

@@ -1,5 +1,6 @@
-"""The typer app. Thin: parse arguments, call the library, print. Each stage is a module here."""
+"""The command line. Thin: parse arguments, call the library, print. Each stage's command is a
+module here (`*_cmd`), `app` builds the typer app from them, `main` runs it."""
 
-from endomd_batch.cli.app import app, main
+from endomd_batch.cli.main import main
 
-__all__ = ["app", "main"]
+__all__ = ["main"]

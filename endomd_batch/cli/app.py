@@ -1,70 +1,34 @@
-"""Top-level typer app and the error boundary: project errors become one line + exit code 2."""
+"""The typer app, built from each stage's command: this module imports the command modules,
+which know nothing of the app (imports go one way); `cli.main` runs it."""
 
 from __future__ import annotations
 
-import errno
-import os
-import sys
-
 import typer
 
-from endomd_batch.errors import EndoMDError
+from endomd_batch.cli.evaluate_cmd import evaluate
+from endomd_batch.cli.export_cmd import export
+from endomd_batch.cli.ingest_cmd import ingest
+from endomd_batch.cli.process_cmd import process
+from endomd_batch.cli.report_cmd import report
+from endomd_batch.cli.slam_cmd import slam
+from endomd_batch.cli.status_cmd import status
+from endomd_batch.cli.synth_cmd import synth
 
-# OSErrors that name a path and that the user can act on (the command's own checks, in
-# endomd_batch.paths, catch most of them before any work; this is the net for the rest)
-_USER_PATH_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT,
-                     errno.EISDIR, errno.ENOTDIR, errno.ENOENT, errno.ENAMETOOLONG, errno.EEXIST}
-_NAMELESS_OK = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}  # a write() names no file
-
-app = typer.Typer(
-    name="endomd-batch",
-    help="EndoMD-SLAM over cohorts of colonoscopy RGB-D recordings.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=False,
-)
+COMMANDS = (evaluate, export, ingest, process, report, slam, status, synth)
 
 
-def _register() -> None:
-    # Each stage's command lives in its own module; importing it adds it to `app`.
-    from endomd_batch.cli import commands  # noqa: F401
+def build_app() -> typer.Typer:
+    """The `endomd-batch` app with every command (each named after its function)."""
+    app = typer.Typer(
+        name="endomd-batch",
+        help="EndoMD-SLAM over cohorts of colonoscopy RGB-D recordings.",
+        no_args_is_help=True,
+        pretty_exceptions_enable=False,
+        add_completion=False,
+    )
+    for command in COMMANDS:
+        app.command()(command)
+    return app
 
 
-def main() -> None:
-    # Before torch loads: OpenMP's default spin-waiting makes every render many times slower
-    # when the machine has other work (measured ~100× on 2 shared cores); a user's setting wins.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    _register()
-    try:
-        # with standalone_mode=False click returns a typer.Exit's code instead of exiting
-        rc = app(standalone_mode=False)
-        if isinstance(rc, int) and rc != 0:
-            sys.exit(rc)
-    except EndoMDError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except OSError as exc:
-        # a path the user gave that cannot be written or read (a folder where a file goes, a
-        # read-only filesystem, a full disk, no permission): one line, like bad input
-        if exc.errno not in _USER_PATH_ERRNOS or (exc.filename is None
-                                                  and exc.errno not in _NAMELESS_OK):
-            raise
-        # a rename (temp file → the user's path) names the destination second
-        name = exc.filename2 if exc.filename2 is not None else exc.filename
-        where = "" if name is None else f"{name}: "
-        print(f"error: {where}{exc.strerror}", file=sys.stderr)
-        sys.exit(2)
-    except (typer.Abort, KeyboardInterrupt):
-        print("aborted", file=sys.stderr)
-        sys.exit(130)
-    except typer.Exit as exc:
-        sys.exit(exc.exit_code)
-    except SystemExit:
-        raise
-    except Exception as exc:
-        # click usage errors (unknown command or option): click's message, no traceback. Typer
-        # vendors its own click (typer._click) in recent releases, so match by behaviour.
-        if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+app = build_app()

@@ -7,7 +7,6 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from endomd_batch.cli.app import app
 from endomd_batch.errors import InputError
 from endomd_batch.paths import writable_file
 
@@ -30,7 +29,6 @@ def _gt_dir(data: Path | None, sequence_id: str) -> Path | None:
     return None
 
 
-@app.command()
 def evaluate(
     output: Path = typer.Argument(..., help="A sequence output folder, or an output root "
                                             "(every sequence folder below it)."),

@@ -8,10 +8,10 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from endomd_batch.batch.stages import JobSpec, execute
-from endomd_batch.cli.app import app
 from endomd_batch.config import load_config
 from endomd_batch.errors import InputError
+from endomd_batch.job.spec import JobSpec
+from endomd_batch.job.stages import execute
 from endomd_batch.paths import writable_file
 
 
@@ -28,7 +28,6 @@ def sequence_dirs(path: Path) -> list[Path]:
     return found
 
 
-@app.command()
 def export(
     path: Path = typer.Argument(..., help="A sequence output folder or a cohort output root."),
     set_: list[str] = typer.Option([], "--set", help="Override a setting (e.g. export.voxel_mm=1)."),

@@ -7,12 +7,10 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from endomd_batch.cli.app import app
 from endomd_batch.config import load_config
 from endomd_batch.data.ingest import FrameRange, ingest_sequence
 
 
-@app.command()
 def ingest(
     sequence_dir: Path = typer.Argument(..., help="A C3VDv2 (rgb/, depth/, pose.txt) or C3VD v1 sequence folder."),
     store: Path = typer.Argument(..., help="The HDF5 frame store to write."),

@@ -23,7 +23,6 @@ from rich.text import Text
 from endomd_batch.batch.cohort import RunOptions, run_cohort
 from endomd_batch.batch.manifest import load_manifest
 from endomd_batch.batch.workers import Event
-from endomd_batch.cli.app import app
 
 
 class _FramesPerSecond(ProgressColumn):
@@ -107,7 +106,6 @@ def _print_summary(output_root: Path, console: Console) -> None:
     console.print(f"{output_root / 'summary.csv'}")
 
 
-@app.command()
 def process(
     manifest: Path = typer.Argument(..., help="Cohort manifest (YAML)."),
     set_: list[str] = typer.Option([], "--set", help="Override a setting for every sequence."),

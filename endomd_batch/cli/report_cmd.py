@@ -7,12 +7,10 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from endomd_batch.cli.app import app
 from endomd_batch.errors import InputError
 from endomd_batch.paths import writable_dir
 
 
-@app.command()
 def report(
     output_root: Path = typer.Argument(..., help="A cohort's output root."),
     evaluate_missing: bool = typer.Option(

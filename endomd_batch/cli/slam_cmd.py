@@ -7,13 +7,11 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from endomd_batch.batch.slam_stage import run_slam_stage
-from endomd_batch.cli.app import app
 from endomd_batch.config import load_config
+from endomd_batch.job.slam_stage import run_slam_stage
 from endomd_batch.paths import writable_dir
 
 
-@app.command()
 def slam(
     store: Path = typer.Argument(..., help="HDF5 frame store written by `ingest`."),
     out: Path = typer.Argument(..., help="Output folder (trajectory, frames.csv, PLY, config)."),

@@ -13,8 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from endomd_batch.batch.ledger import FINISHED, Ledger, open_existing
-from endomd_batch.batch.outputs import verify_cohort
-from endomd_batch.cli.app import app
+from endomd_batch.job.records import verify_cohort
 
 _STYLE = {"done": "green", "skipped": "cyan", "running": "yellow", "pending": "white",
           "failed": "bold red"}
@@ -24,7 +23,6 @@ def _when(t: float | None) -> str:
     return "" if t is None else time.strftime("%m-%d %H:%M:%S", time.localtime(t))
 
 
-@app.command()
 def status(
     output_root: Path = typer.Argument(..., help="A cohort's output root (holds ledger.sqlite)."),
     verify: bool = typer.Option(

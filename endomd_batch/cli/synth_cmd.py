@@ -9,13 +9,11 @@ import typer
 from pydantic import ValidationError
 from rich.console import Console
 
-from endomd_batch.cli.app import app
 from endomd_batch.config.loader import _format_validation_error, parse_set_options
 from endomd_batch.errors import ConfigError
 from endomd_batch.paths import writable_dir
 
 
-@app.command()
 def synth(
     out_root: Path = typer.Argument(..., help="Dataset root to write into (C3VDv2 layout)."),
     name: str = typer.Option("synth_000", help="Sequence name (folder and summary-sheet row)."),

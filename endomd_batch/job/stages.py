@@ -4,7 +4,7 @@ A job is a JSON-able `JobSpec` (what the ledger stores and Ray ships); `execute`
 whatever process holds it and returns a `JobResult` — it never touches the ledger, and writes only
 inside the sequence's own output folder. Each stage first hashes its inputs and its part of the
 config; when both equal those of its last success (recorded in the ledger) and every file it
-recorded then is still there with the same size and sha256 (`batch.outputs`), it is skipped as
+recorded then is still there with the same size and sha256 (`job.records`), it is skipped as
 `unchanged`; an output missing or different makes it run again (`repair` says which), the SLAM
 resuming from its newest checkpoint. What a job wrote comes back in its result for the ledger.
 
@@ -17,83 +17,22 @@ current keyframe, known only during the run; precomputing consecutive pairs was 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from endomd_batch.batch.outputs import (
-    Damage,
-    OutputRecord,
-    describe,
-    record,
-    update_from_file,
-    verify,
-)
 from endomd_batch.errors import EndoMDError, one_line
-
-STAGES = ("ingest", "match", "slam", "export", "evaluate")
-FRAME_STORE_NAME = "frames.h5"
-SLAM_OUTPUTS = ("trajectory.txt", "frames.csv", "static_gaussians.ply", "config.yaml")
-
-Progress = Callable[[int, int | None], None]
-
-
-@dataclass(frozen=True)
-class JobSpec:
-    seq_id: str
-    stage: str
-    seq_dir: str
-    out_dir: str
-    gt_dir: str | None
-    frames: dict[str, Any] | None
-    config: dict[str, Any]  # the resolved EndoMDConfig (model_dump, json mode)
-    force: bool = False
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> JobSpec:
-        return cls(**d)
-
-
-@dataclass(frozen=True)
-class JobResult:
-    seq_id: str
-    stage: str
-    state: str  # done | skipped | failed
-    outcome: str  # ran | unchanged | error
-    seconds: float
-    input_hash: str | None = None
-    config_hash: str | None = None
-    n_frames: int | None = None
-    note: str | None = None
-    outputs: list[dict] | None = None  # OutputRecord dicts: what the job's files are now
-    repair: str | None = None  # a finished job redone: which recorded output was damaged
-
-
-@dataclass(frozen=True)
-class Recorded:
-    """What the ledger holds of a job's last success: its hashes and the files it wrote."""
-
-    input_hash: str | None = None
-    config_hash: str | None = None
-    outputs: tuple[OutputRecord, ...] = ()
-
-    @classmethod
-    def of(cls, value: Recorded | dict | tuple | None) -> Recorded:
-        """From `Claim.recorded` (a plain dict: Ray ships it), an (input, config) hash pair or
-        None (nothing recorded)."""
-        if value is None or isinstance(value, Recorded):
-            return value or cls()
-        if isinstance(value, dict):
-            return cls(value.get("input_hash"), value.get("config_hash"),
-                       tuple(OutputRecord.from_dict(o) for o in value.get("outputs") or ()))
-        return cls(*value)
+from endomd_batch.fingerprints import (
+    hash_files,
+    hash_json,
+    hash_tree_stat,
+    ingest_config_hash,
+    slam_config_hash,
+    store_hash,
+)
+from endomd_batch.job.records import Damage, describe, record, verify
+from endomd_batch.job.spec import JobResult, JobSpec, Progress, Recorded
+from endomd_batch.outputs_contract import MASK_DIR, RENDERS_NAME, SequenceOutputs
 
 
 @dataclass(frozen=True)
@@ -106,34 +45,6 @@ class _Done:
     repair: str | None = None
 
 
-def hash_json(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def hash_files(paths: list[Path]) -> str:
-    """Content hash of files (name + bytes), in the given order; a missing file hashes as such."""
-    h = hashlib.sha256()
-    for p in paths:
-        h.update(p.name.encode() + b"\0")
-        if not p.is_file():
-            h.update(b"<missing>")
-            continue
-        update_from_file(h, p)
-    return h.hexdigest()
-
-
-def hash_tree_stat(root: Path | None) -> str:
-    """Names, sizes and mtimes under a folder (ground truth: large, and rewritten only by synth)."""
-    h = hashlib.sha256()
-    if root is None or not root.is_dir():
-        return h.hexdigest()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            st = p.stat()
-            h.update(f"{p.relative_to(root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()
-
-
 def _config(spec: JobSpec, device: str | None = None):
     from endomd_batch.config import EndoMDConfig
 
@@ -141,17 +52,6 @@ def _config(spec: JobSpec, device: str | None = None):
     if device is not None:
         cfg.device = device
     return cfg
-
-
-# sections that do not change what the SLAM computes: the device name (cuda:0 vs cuda:1), the later
-# stages' settings, and how often it checkpoints
-SLAM_NEUTRAL_SECTIONS = ("device", "export", "evaluation", "checkpoint")
-
-
-def slam_config_hash(config: dict[str, Any]) -> str:
-    """What the SLAM's result depends on (a resolved config, model_dump in json mode): the slam
-    stage's skip test and the checkpoints' compatibility test both use it."""
-    return hash_json({k: v for k, v in config.items() if k not in SLAM_NEUTRAL_SECTIONS})
 
 
 def _check(recorded: Recorded, ih: str, ch: str, out: Path, required: list[Path],
@@ -175,16 +75,11 @@ def _repair(damage: list[Damage]) -> str | None:
     return f"redone: {describe(damage)}" if damage else None
 
 
-def _with_repair(repair: str | None, note: str | None) -> str | None:
-    return "; ".join(x for x in (repair, note) if x) or None
-
-
 def _store_hash(store_path: Path) -> str:
-    from endomd_batch.batch.slam_stage import store_hash
     from endomd_batch.data.framestore import FrameStore
 
     with FrameStore(store_path) as store:
-        return store_hash(store)
+        return store_hash(store.attrs)
 
 
 def drop_damaged_cache(path: Path) -> bool:
@@ -223,14 +118,15 @@ def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None)
     # ingest decides "current" from the sources; a store that is not what this job recorded
     # (truncated, replaced) is rebuilt whatever they say
     damage = [] if spec.force else verify(out, recorded.outputs)
-    res = ingest_sequence(Path(spec.seq_dir), out / FRAME_STORE_NAME, cfg.ingest, frames=frames,
+    res = ingest_sequence(Path(spec.seq_dir), SequenceOutputs(out).frame_store, cfg.ingest,
+                          frames=frames,
                           sequence_id=spec.seq_id, force=spec.force or bool(damage),
                           progress=progress)
     with FrameStore(res.store_path) as store:
         fingerprint = store.attrs.get("input_fingerprint")
-    ch = hash_json({"ingest": spec.config["ingest"], "frames": spec.frames})
+    ch = ingest_config_hash(spec.config["ingest"], spec.frames)
     return _Done("unchanged" if res.skipped else "ran", fingerprint, ch, res.n_frames,
-                 _repair(damage), _repair(damage))
+                 repair=_repair(damage))
 
 
 def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
@@ -240,7 +136,7 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
     from endomd_batch.matching.registry import build_matcher
 
     cfg = _config(spec, device)
-    store_path = Path(spec.out_dir) / FRAME_STORE_NAME
+    store_path = SequenceOutputs(spec.out_dir).frame_store
     ih = _store_hash(store_path)
     matcher = build_matcher(cfg.matching)
     ch = matcher_key(matcher)
@@ -263,70 +159,67 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
 
 
 def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
-    from endomd_batch.batch.slam_stage import run_slam_stage
+    from endomd_batch.job.slam_stage import run_slam_stage
 
-    out = Path(spec.out_dir)
-    store_path = out / FRAME_STORE_NAME
-    ih = _store_hash(store_path)
+    outs = SequenceOutputs(spec.out_dir)
+    ih = _store_hash(outs.frame_store)
     ch = slam_config_hash(spec.config)
-    unchanged, damage = _check(recorded, ih, ch, out, [out / n for n in SLAM_OUTPUTS],
-                               spec.force)
+    required = [outs.trajectory, outs.frames_csv, outs.static_ply, outs.config]
+    unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
     cfg = _config(spec, device)
-    drop_damaged_cache(_cache_path(cfg, store_path))
+    drop_damaged_cache(_cache_path(cfg, outs.frame_store))
     # a rerun after an interruption, or of a finished run whose outputs were damaged, continues
     # from the newest checkpoint; --force/--restart starts afresh
-    res = run_slam_stage(store_path, out, cfg, resume=not spec.force,
+    transient_damaged = any(d.path == RENDERS_NAME or d.path.startswith(f"{MASK_DIR}/")
+                            for d in damage)
+    res = run_slam_stage(outs.frame_store, outs.root, cfg, resume=not spec.force,
                          progress=None if progress is None else (lambda d, n, _log: progress(d, n)),
-                         transient_intact=not any(d.path.startswith("transient")
-                                                  for d in damage))
+                         transient_intact=not transient_damaged)
     resumed = "" if res.resumed_from is None else f"resumed after frame {res.resumed_from}; "
     skipped = "".join(f"; {n}" for n in res.notes)  # checkpoints that could not be used
-    repair = _repair(damage)
-    return _Done("ran", ih, ch, res.n_frames, _with_repair(
-        repair, f"{resumed}{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
-        f"{res.matcher_pairs_computed} pairs matched in the SLAM{skipped}"), repair)
-
-
-def _export_inputs(out: Path) -> list[Path]:
-    return [out / "static_gaussians.ply", out / "trajectory.txt", out / "frames.csv"]
+    return _Done("ran", ih, ch, res.n_frames,
+                 f"{resumed}{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
+                 f"{res.matcher_pairs_computed} pairs matched in the SLAM{skipped}",
+                 _repair(damage))
 
 
 def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
     from endomd_batch.export.mesh import export_mesh
 
-    out = Path(spec.out_dir)
-    store_path = out / FRAME_STORE_NAME
-    ih = hash_json([_store_hash(store_path), hash_files(_export_inputs(out))])
+    outs = SequenceOutputs(spec.out_dir)
+    ih = hash_json([_store_hash(outs.frame_store), hash_files(outs.slam_inputs_of_export)])
     ch = hash_json({"export": spec.config["export"], "render": spec.config["render"]})
     cfg = _config(spec)
     if not cfg.export.mesh:
-        return _Done("ran", ih, ch, note="mesh export disabled (export.mesh: false)")
-    unchanged, damage = _check(recorded, ih, ch, out, [out / "mesh.ply"], spec.force)
+        # a mesh of an earlier export with other settings is no output of this one: it would be
+        # recorded as this job's, evaluated and shown in the report
+        stale = outs.mesh.is_file()
+        outs.mesh.unlink(missing_ok=True)
+        return _Done("ran", ih, ch, note="mesh export disabled (export.mesh: false)"
+                     + ("; removed the mesh.ply of an earlier export" if stale else ""))
+    unchanged, damage = _check(recorded, ih, ch, outs.root, [outs.mesh], spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
-    res = export_mesh(out, store_path, cfg, device)
-    repair = _repair(damage)
-    return _Done("ran", ih, ch, note=_with_repair(
-        repair, f"mesh: {res.n_views} views, {res.n_triangles} triangles"), repair=repair)
+    res = export_mesh(outs.root, outs.frame_store, cfg, device)
+    return _Done("ran", ih, ch, note=f"mesh: {res.n_views} views, {res.n_triangles} triangles",
+                 repair=_repair(damage))
 
 
 def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
     from endomd_batch.evaluate.sequence import evaluate_sequence
 
-    out = Path(spec.out_dir)
+    outs = SequenceOutputs(spec.out_dir)
     gt = Path(spec.gt_dir) if spec.gt_dir else None
-    inputs = _export_inputs(out) + [out / "trajectory_gt.txt", out / "mesh.ply"]
-    ih = hash_json([hash_files(inputs), hash_tree_stat(out / "transient"),
-                    hash_tree_stat(gt)])
+    inputs = outs.slam_inputs_of_export + [outs.trajectory_gt, outs.mesh]
+    ih = hash_json([hash_files(inputs), hash_tree_stat(outs.masks), hash_tree_stat(gt)])
     ch = hash_json({k: v for k, v in spec.config.items() if k != "device"})
-    unchanged, damage = _check(recorded, ih, ch, out, [out / "metrics.json"], spec.force)
+    unchanged, damage = _check(recorded, ih, ch, outs.root, [outs.metrics], spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
-    evaluate_sequence(out, _config(spec), gt)
-    repair = _repair(damage)
-    return _Done("ran", ih, ch, note=repair, repair=repair)
+    evaluate_sequence(outs.root, _config(spec), gt)
+    return _Done("ran", ih, ch, repair=_repair(damage))
 
 
 _RUNNERS = {"ingest": _run_ingest, "match": _run_match, "slam": _run_slam,
@@ -364,7 +257,7 @@ def sweep_partial_files(out_dir: Path) -> list[Path]:
     return removed
 
 
-def execute(spec: JobSpec, device: str, recorded: Recorded | dict | tuple | None = None,
+def execute(spec: JobSpec, device: str, recorded: dict | None = None,
             progress: Progress | None = None) -> JobResult:
     """Run one job; every failure comes back as a `failed` result with a one-line reason.
     `recorded`: the ledger's record of its last success (see `Recorded.of`)."""

@@ -2,10 +2,13 @@
 
 Each file is a torch.save of tensors and plain values only (the SLAM's state_dict plus a header),
 written atomically and read back with `torch.load(weights_only=True)`, so a checkpoint cannot run
-code. The header ties a checkpoint to its inputs: the frame store's content hash and the hash of
-the configuration that decides the result (`batch.stages.slam_config_hash`: not `device`,
-`export`, `evaluation` or `checkpoint` — a run may resume on another GPU of the cohort's pool). A checkpoint that does not load — truncated, another schema,
-other inputs — is reported and the next older one is tried.
+code. The header ties a checkpoint to its inputs: the frame store's content hash, the hash of
+the configuration that decides the result (`fingerprints.checkpoint_config_hash`: not `device`,
+`export`, `evaluation` or `checkpoint` — a run may resume on another GPU of the cohort's pool)
+and the rasterizer backend that ran (resolved for the device: `auto` is gsplat on a GPU worker,
+the fused kernel or torch on a CPU one, and they do not round alike, so a resume on another
+backend would not give the run's result). A checkpoint that does not load — truncated, another
+schema, other inputs, another backend — is reported and the next older one is tried.
 """
 
 from __future__ import annotations
@@ -18,14 +21,16 @@ from pathlib import Path
 import torch
 
 from endomd_batch.atomic import write_bytes_atomic
-from endomd_batch.batch.stages import slam_config_hash
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.faults import fault_point
+from endomd_batch.fingerprints import checkpoint_config_hash
+from endomd_batch.outputs_contract import CHECKPOINT_DIR
 
-CHECKPOINT_DIR = "checkpoints"
 SCHEMA = 1
+
+
 def result_config_hash(cfg: EndoMDConfig) -> str:
-    return slam_config_hash(cfg.model_dump(mode="json"))
+    return checkpoint_config_hash(cfg.model_dump(mode="json"))
 
 
 @dataclass(frozen=True)
@@ -36,9 +41,12 @@ class Loaded:
 
 
 class CheckpointStore:
-    def __init__(self, out_dir: Path, store_hash: str, config_hash: str, keep: int = 2):
+    def __init__(self, out_dir: Path, store_hash: str, config_hash: str, backend: str,
+                 keep: int = 2):
+        """`backend`: the rasterizer this run renders with (`splat.render.resolve_backend`)."""
         self.dir = Path(out_dir) / CHECKPOINT_DIR
-        self.header = {"schema": SCHEMA, "store_hash": store_hash, "config_hash": config_hash}
+        self.header = {"schema": SCHEMA, "store_hash": store_hash, "config_hash": config_hash,
+                       "backend": backend}
         self.keep = keep
 
     def paths(self) -> list[Path]:
@@ -83,6 +91,12 @@ class CheckpointStore:
                 continue
             if header.get("config_hash") != self.header["config_hash"]:
                 report(f"{path}: checkpoint was made with another configuration; not resuming "
+                       "from it")
+                continue
+            if header.get("backend") != self.header["backend"]:
+                made = header.get("backend") or "an unrecorded"
+                report(f"{path}: checkpoint was made with the {made} rasterizer, this run renders "
+                       f"with {self.header['backend']} (the result would differ); not resuming "
                        "from it")
                 continue
             return Loaded(int(header["n_processed"]), state, path)

@@ -1,37 +1,21 @@
-"""What each stage writes into a sequence folder, its records (size + sha256) and their check.
+"""A job's output records (size + sha256 of each file its stage owns) and their check.
 
-Every file belongs to exactly one stage, so a damaged file names the stage that redoes it:
-
-- ingest: `frames.h5`;
-- match: nothing recorded: its matcher cache (`frames.matches.<key>.h5`) is also written by the
-  SLAM (the pairs it matches), holds only derivable data and is read back in full, and dropped
-  when damaged, before each use (`stages.drop_damaged_cache`);
-- slam: `trajectory.txt`, `trajectory_gt.txt`, `frames.csv`, `static_gaussians.ply`,
-  `config.yaml`, `slam_run.json`, `transient_renders.h5` and `transient/*.exr` — not
-  `checkpoints/` (resume state, replaced as the SLAM runs);
-- export: `mesh.ply`;
-- evaluate: `metrics.json`.
-
-Files the `report` command adds (plots, HTML) belong to no stage and are not recorded.
+Every file belongs to exactly one stage (`outputs_contract.STAGE_FILES`), so a damaged file
+names the stage that redoes it. The match stage records nothing: its matcher cache
+(`frames.matches.<key>.h5`) is also written by the SLAM (the pairs it matches), holds only
+derivable data and is read back in full, and dropped when damaged, before each use
+(`job.stages.drop_damaged_cache`). Files the `report` command adds (plots, HTML) belong to no
+stage and are not recorded.
 """
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-CHUNK = 1 << 20
-
-_OWNED: dict[str, tuple[str, ...]] = {
-    "ingest": ("frames.h5",),
-    "match": (),
-    "slam": ("trajectory.txt", "trajectory_gt.txt", "frames.csv", "static_gaussians.ply",
-             "config.yaml", "slam_run.json", "transient_renders.h5", "transient/*.exr"),
-    "export": ("mesh.ply",),
-    "evaluate": ("metrics.json",),
-}
+from endomd_batch.fingerprints import file_sha256
+from endomd_batch.outputs_contract import STAGE_FILES
 
 
 @dataclass(frozen=True)
@@ -61,25 +45,11 @@ class Damage:
         return f"{self.path} {self.problem}"
 
 
-def update_from_file(h, path: Path) -> None:
-    """Feed a file's bytes to hash `h` in 1 MiB chunks (frame stores run to gigabytes)."""
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(CHUNK), b""):
-            h.update(chunk)
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    update_from_file(h, path)
-    return h.hexdigest()
-
-
 def owned_files(stage: str, out_dir: Path) -> list[Path]:
     """The files of this stage that exist in a sequence folder now, sorted."""
     out_dir = Path(out_dir)
     found: set[Path] = set()
-    for pattern in _OWNED[stage]:
+    for pattern in STAGE_FILES[stage]:
         found.update(p for p in out_dir.glob(pattern) if p.is_file())
     return sorted(found)
 
@@ -137,7 +107,7 @@ def verify_cohort(jobs: Iterable[tuple[str, str, Path, tuple[OutputRecord, ...]]
     checked, problems = 0, []
     for seq_id, stage, out_dir, records in jobs:
         if not records:
-            if _OWNED[stage]:
+            if STAGE_FILES[stage]:
                 problems.append(FileProblem(seq_id, stage, Path(out_dir),
                                             "no output records in the ledger (finished before "
                                             "they were kept; rerun process to record them)"))

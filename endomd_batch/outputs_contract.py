@@ -1,0 +1,141 @@
+"""The output contract: every file a sequence folder (and a cohort's output root) holds, named
+once (design.md §4). A leaf: it imports nothing of the package, so every layer can use it.
+
+`SequenceOutputs(folder)` gives each file's path; `is_sequence_output` answers, for every
+command (export, evaluate, report, summary), whether a folder holds a run's outputs. Which stage
+writes which of these files (the ledger's records) is `STAGE_FILES`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+# per sequence, written by ingest
+FRAME_STORE_NAME = "frames.h5"
+# … by the SLAM
+TRAJECTORY_NAME = "trajectory.txt"
+TRAJECTORY_GT_NAME = "trajectory_gt.txt"
+FRAMES_CSV_NAME = "frames.csv"
+STATIC_PLY_NAME = "static_gaussians.ply"
+CONFIG_NAME = "config.yaml"
+RUN_INFO_NAME = "slam_run.json"
+MASK_DIR = "transient"  # transient/NNNN.exr, one α^t mask per processed frame
+RENDERS_NAME = "transient_renders.h5"
+PARTS_DIR = "transient_parts"  # transient rows committed at each checkpoint, merged at the end
+CHECKPOINT_DIR = "checkpoints"
+# … by export, evaluate and report
+MESH_NAME = "mesh.ply"
+METRICS_NAME = "metrics.json"
+PLOTS_DIR = "plots"
+
+# per cohort, in the output root
+LEDGER_NAME = "ledger.sqlite"
+SUMMARY_NAME = "summary.csv"
+REPORT_DIR = "report"
+
+# The files each stage owns, as globs relative to the sequence folder: a damaged file names the
+# stage that redoes it. Not `checkpoints/` nor the transient parts (resume state, replaced as the
+# SLAM runs), nor the matcher cache (derivable, checked in full before each use), nor plots.
+STAGE_FILES: dict[str, tuple[str, ...]] = {
+    "ingest": (FRAME_STORE_NAME,),
+    "match": (),
+    "slam": (TRAJECTORY_NAME, TRAJECTORY_GT_NAME, FRAMES_CSV_NAME, STATIC_PLY_NAME, CONFIG_NAME,
+             RUN_INFO_NAME, RENDERS_NAME, f"{MASK_DIR}/*.exr"),
+    "export": (MESH_NAME,),
+    "evaluate": (METRICS_NAME,),
+}
+
+
+@dataclass(frozen=True)
+class SequenceOutputs:
+    """The paths of one sequence folder's files."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def frame_store(self) -> Path:
+        return self.root / FRAME_STORE_NAME
+
+    @property
+    def trajectory(self) -> Path:
+        return self.root / TRAJECTORY_NAME
+
+    @property
+    def trajectory_gt(self) -> Path:
+        return self.root / TRAJECTORY_GT_NAME
+
+    @property
+    def frames_csv(self) -> Path:
+        return self.root / FRAMES_CSV_NAME
+
+    @property
+    def static_ply(self) -> Path:
+        return self.root / STATIC_PLY_NAME
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG_NAME
+
+    @property
+    def run_info(self) -> Path:
+        return self.root / RUN_INFO_NAME
+
+    @property
+    def masks(self) -> Path:
+        return self.root / MASK_DIR
+
+    @property
+    def transient_renders(self) -> Path:
+        return self.root / RENDERS_NAME
+
+    @property
+    def transient_parts(self) -> Path:
+        return self.root / PARTS_DIR
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / CHECKPOINT_DIR
+
+    @property
+    def mesh(self) -> Path:
+        return self.root / MESH_NAME
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / METRICS_NAME
+
+    @property
+    def plots(self) -> Path:
+        return self.root / PLOTS_DIR
+
+    @property
+    def slam_inputs_of_export(self) -> list[Path]:
+        """The SLAM outputs the mesh export (and so the evaluation) reads."""
+        return [self.static_ply, self.trajectory, self.frames_csv]
+
+    def is_sequence_output(self) -> bool:
+        """Whether the SLAM wrote its outputs here: its trajectory or its per-frame log."""
+        return self.trajectory.is_file() or self.frames_csv.is_file()
+
+    def is_evaluated(self) -> bool:
+        return self.metrics.is_file()
+
+
+def sequence_output_dirs(path: Path) -> list[Path]:
+    """`[path]` when it is a sequence output folder, else its sub-folders that are (sorted);
+    empty when neither."""
+    path = Path(path)
+    if SequenceOutputs(path).is_sequence_output():
+        return [path]
+    if not path.is_dir():
+        return []
+    return sorted(p for p in path.iterdir() if p.is_dir() and SequenceOutputs(p).is_sequence_output())
+
+
+def evaluated_dirs(output_root: Path) -> list[Path]:
+    """The sequence folders of an output root that hold metrics, sorted by name."""
+    return sorted(p.parent for p in Path(output_root).glob(f"*/{METRICS_NAME}"))
