@@ -118,8 +118,9 @@ class SequenceOutputs:
         return [self.static_ply, self.trajectory, self.frames_csv]
 
     def is_sequence_output(self) -> bool:
-        """Whether the SLAM wrote its outputs here: its trajectory or its per-frame log."""
-        return self.trajectory.is_file() or self.frames_csv.is_file()
+        """Whether the SLAM wrote its outputs here (its trajectory: every later command reads
+        it)."""
+        return self.trajectory.is_file()
 
     def is_evaluated(self) -> bool:
         return self.metrics.is_file()

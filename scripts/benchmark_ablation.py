@@ -45,6 +45,7 @@ from endomd_batch.evaluate.sequence import evaluate_sequence
 from endomd_batch.export.exr import mask_name, read_exr_channels
 from endomd_batch.export.tum import read_tum
 from endomd_batch.job.slam_stage import run_slam_stage
+from endomd_batch.outputs_contract import SequenceOutputs
 from endomd_batch.splat.ply import read_ply
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,10 +62,10 @@ def floaters(out_dir: Path, store: FrameStore, mesh_path: Path, far_mm: float = 
     """Share of static Gaussians farther than `far_mm` from the true surface."""
     if store.poses_gt is None:
         return None
-    means = read_ply(out_dir / "static_gaussians.ply").means.detach().cpu().numpy().astype(np.float64)
+    means = read_ply(SequenceOutputs(out_dir).static_ply).means.detach().cpu().numpy().astype(np.float64)
     if len(means) == 0:
         return None
-    _, est = read_tum(out_dir / "trajectory.txt")
+    _, est = read_tum(SequenceOutputs(out_dir).trajectory)
     to_world = store.poses_gt[0] @ np.linalg.inv(est[0])  # first camera ↔ first camera
     pts = means @ to_world[:3, :3].T + to_world[:3, 3]
     scene = o3d.t.geometry.RaycastingScene()
@@ -90,8 +91,8 @@ def mask_study(out_dir: Path, store: FrameStore, gt_dir: Path, cfg) -> dict:
     pixels called lens — on non-flush frames (every frame for the masks, every 3rd for PSNR)."""
     gt = load_groundtruth(gt_dir, store)
     flush = lambda i: gt.labels.get(i, {}).get("flush", 0.0) > 0.5  # noqa: E731
-    _, P = read_tum(out_dir / "trajectory.txt")
-    renderer = StaticRenderer(out_dir / "static_gaussians.ply", store.K, store.width,
+    _, P = read_tum(SequenceOutputs(out_dir).trajectory)
+    renderer = StaticRenderer(SequenceOutputs(out_dir).static_ply, store.K, store.width,
                               store.height, cfg)
     age = np.zeros((store.height, store.width), np.int64)
     bins = {b: [0, 0, 0] for b in AGE_BINS}  # tp, fn, fp
@@ -103,7 +104,7 @@ def mask_study(out_dir: Path, store: FrameStore, gt_dir: Path, cfg) -> dict:
         age = np.where(truth, age + 1, 0)
         if flush(i):
             continue
-        exr = out_dir / "transient" / mask_name(i)
+        exr = SequenceOutputs(out_dir).masks / mask_name(i)
         ch = read_exr_channels(exr) if exr.is_file() else {}
         if "Y" in ch:
             pred = ch["Y"] >= 0.5

@@ -34,6 +34,7 @@ from endomd_batch.evaluate.trajectory import ate_rmse_mm, position_errors_mm
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import read_tum
 from endomd_batch.job.slam_stage import run_slam_stage
+from endomd_batch.outputs_contract import SequenceOutputs
 
 REPO = Path(__file__).resolve().parents[1]
 SEQUENCES = [
@@ -57,10 +58,10 @@ def flush_intervals(labels: list[int]) -> list[tuple[int, int]]:
 
 
 def evaluate(out: Path, store: Path, labels: list[int]) -> dict:
-    _, est = read_tum(out / "trajectory.txt")
+    _, est = read_tum(SequenceOutputs(out).trajectory)
     with FrameStore(store) as s:
         gt = s.poses_gt
-    rows = read_frames_csv(out / "frames.csv")
+    rows = read_frames_csv(SequenceOutputs(out).frames_csv)
     gate = np.array([int(r["gate"]) for r in rows], bool)
     flush = np.array(labels, bool)[: len(gate)]
     err = position_errors_mm(est, gt)

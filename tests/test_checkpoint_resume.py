@@ -14,7 +14,7 @@ from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
 from endomd_batch.export.exr import read_alpha_exr
-from endomd_batch.export.transient import RENDERS_NAME, read_transient_renders
+from endomd_batch.export.transient import RENDERS_NAME, TransientRenders
 from endomd_batch.export.tum import read_tum
 from endomd_batch.job.slam_stage import run_slam_stage
 from endomd_batch.outputs_contract import CHECKPOINT_DIR
@@ -68,9 +68,15 @@ def _assert_same_outputs(a: Path, b: Path) -> None:
     ga, gb = read_ply(a / "static_gaussians.ply"), read_ply(b / "static_gaussians.ply")
     assert torch.equal(ga.means, gb.means) and torch.equal(ga.colors, gb.colors)
     assert ga.normals is not None and torch.equal(ga.normals, gb.normals)  # the light is on
-    ia, aa, ca = read_transient_renders(a / RENDERS_NAME)
-    ib, ab, cb = read_transient_renders(b / RENDERS_NAME)
-    assert np.array_equal(ia, ib) and np.array_equal(aa, ab) and np.array_equal(ca, cb)
+    ra, rb = TransientRenders(a / RENDERS_NAME), TransientRenders(b / RENDERS_NAME)
+    try:
+        assert np.array_equal(ra.frame_index, rb.frame_index)
+        assert np.array_equal(ra.alpha(slice(None)), rb.alpha(slice(None)))
+        assert np.array_equal(ra.rgb(slice(None)), rb.rgb(slice(None)))
+        ia = ra.frame_index
+    finally:
+        ra.close()
+        rb.close()
     exrs = sorted(p.name for p in (a / "transient").iterdir())
     assert exrs == sorted(p.name for p in (b / "transient").iterdir()) and len(exrs) == len(ia)
     for name in exrs:

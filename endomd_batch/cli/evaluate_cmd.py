@@ -8,11 +8,13 @@ import typer
 from rich.console import Console
 
 from endomd_batch.errors import InputError
+from endomd_batch.outputs_contract import (
+    SUMMARY_NAME,
+    TRAJECTORY_NAME,
+    SequenceOutputs,
+    sequence_output_dirs,
+)
 from endomd_batch.paths import writable_file
-
-
-def _is_sequence_dir(p: Path) -> bool:
-    return (p / "trajectory.txt").is_file() or (p / "frames.csv").is_file()
 
 
 def _gt_dir(data: Path | None, sequence_id: str) -> Path | None:
@@ -46,27 +48,27 @@ def evaluate(
 
     if not output.is_dir():
         raise InputError("output folder not found", output)
-    single = _is_sequence_dir(output)
-    dirs = [output] if single else sorted(p for p in output.iterdir()
-                                          if p.is_dir() and _is_sequence_dir(p))
+    single = SequenceOutputs(output).is_sequence_output()
+    dirs = sequence_output_dirs(output)
     if not dirs:
-        raise InputError("no sequence outputs here (no trajectory.txt or frames.csv, nor in its "
+        raise InputError(f"no sequence outputs here (no {TRAJECTORY_NAME} in it or its "
                          "sub-folders)", output)
     for d in dirs:  # metrics.json in each, summary.csv at the root: say now if they cannot be
-        writable_file(d / "metrics.json", "metrics file")
+        writable_file(SequenceOutputs(d).metrics, "metrics file")
     if not single:
-        writable_file(output / "summary.csv", "summary table")
+        writable_file(output / SUMMARY_NAME, "summary table")
     console = Console(stderr=True)
     for d in dirs:
         if config is not None or set_:
+            saved = SequenceOutputs(d).config
             cfg = load_config(config if config is not None else (
-                d / "config.yaml" if (d / "config.yaml").is_file() else None), list(set_))
+                saved if saved.is_file() else None), list(set_))
         else:
             cfg = run_config(d)
         with console.status(f"evaluating {d.name}…"):
             m = evaluate_sequence(d, cfg, _gt_dir(data, d.name))
         ate = m["trajectory"].get("ate_rmse_mm")
-        console.print(f"{d / 'metrics.json'}: ATE "
+        console.print(f"{SequenceOutputs(d).metrics}: ATE "
                       f"{'n/a' if ate is None else f'{ate:.3f} mm'}")
     if not single:
         out = Console()
@@ -74,4 +76,4 @@ def evaluate(
         rows = summary_rows(output)
         if is_ablation(rows):
             out.print(table2(rows))
-        console.print(f"{output / 'summary.csv'}")
+        console.print(f"{output / SUMMARY_NAME}")

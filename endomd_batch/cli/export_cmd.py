@@ -9,21 +9,21 @@ import typer
 from rich.console import Console
 
 from endomd_batch.config import load_config
+from endomd_batch.device import resolve_device
 from endomd_batch.errors import InputError
 from endomd_batch.job.spec import JobSpec
 from endomd_batch.job.stages import execute
+from endomd_batch.outputs_contract import TRAJECTORY_NAME, SequenceOutputs, sequence_output_dirs
 from endomd_batch.paths import writable_file
 
 
 def sequence_dirs(path: Path) -> list[Path]:
     """`path` itself when it is a sequence output folder, else its sequence subfolders."""
-    if (path / "static_gaussians.ply").is_file():
-        return [path]
     if not path.is_dir():
         raise InputError("not a folder", path)
-    found = sorted(p for p in path.iterdir() if (p / "static_gaussians.ply").is_file())
+    found = sequence_output_dirs(path)
     if not found:
-        raise InputError("no sequence output here (no static_gaussians.ply in it or its "
+        raise InputError(f"no sequence output here (no {TRAJECTORY_NAME} in it or its "
                          "subfolders)", path)
     return found
 
@@ -37,12 +37,13 @@ def export(
     failed = 0
     dirs = sequence_dirs(path)
     for out in dirs:  # before any work: every mesh can be written
-        writable_file(out / "mesh.ply", "mesh")
+        writable_file(SequenceOutputs(out).mesh, "mesh")
     for out in dirs:
-        cfg = load_config(out / "config.yaml", list(set_))
+        cfg = load_config(SequenceOutputs(out).config, list(set_))
         spec = JobSpec(out.name, "export", "", str(out), None, None,
                        cfg.model_dump(mode="json"), force=True)
-        res = execute(spec, "cpu")
+        # the run's device when it is there; reading outputs back gives the same on the CPU
+        res = execute(spec, str(resolve_device(cfg.device, fall_back_to_cpu=True)))
         if res.state == "failed":
             failed += 1
             print(f"error: {out.name}: {res.note}", file=sys.stderr)

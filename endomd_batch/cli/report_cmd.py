@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 
 from endomd_batch.errors import InputError
+from endomd_batch.outputs_contract import REPORT_DIR, SequenceOutputs
 from endomd_batch.paths import writable_dir
 
 
@@ -18,17 +19,18 @@ def report(
 ) -> None:
     """Write <output_root>/report/ (cohort table with mesh thumbnails, a page per sequence with
     its 3D view, lens timeline and plots); prints the page to open and the folder's size."""
-    from endomd_batch.evaluate.sequence import METRICS_NAME, evaluate_sequence
+    from endomd_batch.evaluate.sequence import evaluate_sequence
     from endomd_batch.report.assets import folder_size, human_size
     from endomd_batch.report.html import write_report
 
     if not output_root.is_dir():
         raise InputError("output root not found", output_root)
-    writable_dir(output_root / "report", "report folder")
+    writable_dir(output_root / REPORT_DIR, "report folder")
     console = Console(stderr=True)
     if evaluate_missing:
         for d in sorted(p for p in output_root.iterdir() if p.is_dir()):
-            if (d / "trajectory.txt").is_file() and not (d / METRICS_NAME).is_file():
+            outs = SequenceOutputs(d)
+            if outs.is_sequence_output() and not outs.is_evaluated():
                 with console.status(f"evaluating {d.name}…"):
                     evaluate_sequence(d)
     with console.status("report…"):

@@ -14,8 +14,9 @@ from endomd_batch.evaluate.groundtruth import GroundTruth
 from endomd_batch.evaluate.renders import StaticRenderer, TransientOutputs
 from endomd_batch.evaluate.trajectory import associate
 from endomd_batch.export.tum import read_tum
+from endomd_batch.outputs_contract import PLOTS_DIR, SequenceOutputs
 
-PLOTS_DIR = "plots"
+__all__ = ["PLOTS_DIR", "sequence_plots"]
 
 
 def _figure(**kw):
@@ -41,12 +42,13 @@ def _flags(rows: list[dict[str, str]]) -> dict[int, dict[str, bool]]:
 
 def trajectory_figure(out_dir: Path, rows: list[dict[str, str]], metrics: dict, path: Path) -> Path:
     """Estimate (aligned onto GT with the ATE's SE(3)) vs GT, top (x–z) and side (y–z) views."""
-    ts_e, P = read_tum(out_dir / "trajectory.txt")
+    outs = SequenceOutputs(out_dir)
+    ts_e, P = read_tum(outs.trajectory)
     est = P[:, :3, 3]
     gt = None
     tr = metrics.get("trajectory", {})
-    if tr.get("available") and (out_dir / "trajectory_gt.txt").is_file():
-        ts_g, Q = read_tum(out_dir / "trajectory_gt.txt")
+    if tr.get("available") and outs.trajectory_gt.is_file():
+        ts_g, Q = read_tum(outs.trajectory_gt)
         T = np.asarray(tr["alignment_gt_from_est"])
         est = est @ T[:3, :3].T + T[:3, 3]
         i_e, i_g = associate(ts_e, ts_g)
@@ -107,14 +109,15 @@ def rho_figure(out_dir: Path, rows: list[dict[str, str]], cfg: EndoMDConfig,
 def strip_figure(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
                  rows: list[dict[str, str]], path: Path) -> Path:
     """A few frames: observed / composite / static render / transient alpha."""
-    ts, P = read_tum(out_dir / "trajectory.txt")
+    outs = SequenceOutputs(out_dir)
+    ts, P = read_tum(outs.trajectory)
     pose_of = {int(round(t)): T for t, T in zip(ts, P)}
     pos_of = {int(i): p for p, i in enumerate(store.frame_index)}
     frames = [int(r["frame"]) for r in rows if int(r["frame"]) in pose_of
               and int(r["frame"]) in pos_of]
     k = min(cfg.evaluation.strip_frames, len(frames))
     pick = [frames[int(j)] for j in np.linspace(0, len(frames) - 1, k).round()] if k else []
-    renderer = StaticRenderer(out_dir / "static_gaussians.ply", store.K, store.width,
+    renderer = StaticRenderer(outs.static_ply, store.K, store.width,
                               store.height, cfg)
     tr = TransientOutputs(out_dir)
     fig = _figure(figsize=(2.4 * 4, 2.0 * max(k, 1) + 0.4))
@@ -157,24 +160,25 @@ def sequence_plots(out_dir: Path, cfg: EndoMDConfig | None = None,
     import json
 
     from endomd_batch.evaluate.groundtruth import default_gt_dir, load_groundtruth
-    from endomd_batch.evaluate.sequence import METRICS_NAME, run_config
+    from endomd_batch.evaluate.sequence import run_config
     from endomd_batch.export.frames_csv import read_frames_csv
 
     out_dir = Path(out_dir)
+    outs = SequenceOutputs(out_dir)
     cfg = cfg if cfg is not None else run_config(out_dir)
     if metrics is None:
-        mp = out_dir / METRICS_NAME
+        mp = outs.metrics
         metrics = json.loads(mp.read_text()) if mp.is_file() else {}
-    rows = read_frames_csv(out_dir / "frames.csv")
-    plots = out_dir / PLOTS_DIR
+    rows = read_frames_csv(outs.frames_csv)
+    plots = outs.plots
     written = [trajectory_figure(out_dir, rows, metrics, plots / "trajectory.png")]
-    store_path = out_dir / "frames.h5"
+    store_path = outs.frame_store
     if store_path.is_file():
         with FrameStore(store_path) as store:
             gt_dir = gt_dir if gt_dir is not None else default_gt_dir(store.attrs, out_dir.name)
             gt = load_groundtruth(gt_dir, store) if gt_dir is not None else None
             written.append(rho_figure(out_dir, rows, cfg, gt, plots / "rho.png"))
-            if (out_dir / "static_gaussians.ply").is_file():
+            if outs.static_ply.is_file():
                 written.append(strip_figure(out_dir, store, cfg, rows, plots / "strip.png"))
     else:
         written.append(rho_figure(out_dir, rows, cfg, None, plots / "rho.png"))

@@ -6,6 +6,7 @@ Each section of the JSON is either a set of figures or `{"available": false, "re
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,9 @@ from endomd_batch.evaluate.runtime import runtime_metrics
 from endomd_batch.evaluate.trajectory import associate, ate, rpe
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import read_tum
+from endomd_batch.outputs_contract import MASK_DIR, METRICS_NAME, RENDERS_NAME, SequenceOutputs
 
-METRICS_NAME = "metrics.json"
+__all__ = ["METRICS_NAME", "evaluate_sequence", "run_config"]
 SCHEMA_VERSION = 1
 
 
@@ -33,12 +35,13 @@ def _unavailable(reason: str) -> dict:
 
 def run_config(out_dir: Path) -> EndoMDConfig:
     """The resolved config a run saved beside its outputs (defaults if it saved none)."""
-    path = out_dir / "config.yaml"
+    path = SequenceOutputs(out_dir).config
     return load_config(path if path.is_file() else None)
 
 
 def trajectory_metrics(out_dir: Path) -> dict:
-    est_path, gt_path = out_dir / "trajectory.txt", out_dir / "trajectory_gt.txt"
+    outs = SequenceOutputs(out_dir)
+    est_path, gt_path = outs.trajectory, outs.trajectory_gt
     if not est_path.is_file():
         raise InputError("no trajectory.txt: run the slam stage first", out_dir)
     ts_e, P = read_tum(est_path)
@@ -99,15 +102,122 @@ def gate_metrics(rows: list[dict[str, str]], gt: GroundTruth | None) -> dict:
     }
 
 
+@dataclass
+class _Scores:
+    """What the evaluated frames add up to, frame by frame."""
+
+    pf: dict[str, list] = field(default_factory=lambda: {k: [] for k in (
+        "frame", "psnr_db", "ssim", "lpips", "depth_rmse_mm", "static_coverage",
+        "clean_psnr_db", "clean_ssim", "clean_lpips", "mask_iou")})
+    masks: dict[str, list] = field(default_factory=lambda: {"all": [[], []],
+                                                            "no_flush": [[], []]})
+    sq_sum: float = 0.0
+    n_valid: int = 0
+    n_composite: int = 0
+
+
+def _score_frame(i: int, f, r, tr: TransientOutputs, gt: GroundTruth | None, lp, ev,
+                 flush: bool, store: FrameStore, acc: _Scores) -> None:
+    """Add frame `i` (its stored frame `f`, its static render `r`) to `acc`."""
+    pf, win, sig = acc.pf, ev.ssim_window_px, ev.ssim_sigma_px
+    obs = f.rgb.astype(np.float32) / 255.0
+    comp = tr.composite(i, r.rgb)
+    if comp is not None and comp.shape != obs.shape:
+        raise InputError(f"transient render of frame {i} is {comp.shape[1]}x"
+                         f"{comp.shape[0]}, the frames are {store.width}x{store.height}",
+                         tr.h5_path)
+    acc.n_composite += comp is not None
+    comp = r.rgb if comp is None else comp
+    pf["frame"].append(i)
+    pf["psnr_db"].append(psnr(comp, obs))
+    pf["ssim"].append(ssim(comp, obs, 1.0, win, sig))
+    pf["lpips"].append(lp(comp, obs) if lp else None)
+    d2 = (r.depth[f.valid] - f.depth[f.valid]).astype(np.float64) ** 2
+    acc.sq_sum += float(d2.sum())
+    acc.n_valid += int(d2.size)
+    pf["depth_rmse_mm"].append(float(np.sqrt(d2.mean())) if d2.size else None)
+    pf["static_coverage"].append(float(np.mean(r.alpha > 0.5)))
+    clean = gt.clean(i) if gt is not None and gt.has("clean") else None
+    if clean is not None:
+        c = clean.astype(np.float32) / 255.0
+        pf["clean_psnr_db"].append(psnr(r.rgb, c))
+        pf["clean_ssim"].append(ssim(r.rgb, c, 1.0, win, sig))
+        pf["clean_lpips"].append(lp(r.rgb, c) if lp else None)
+    else:
+        for k in ("clean_psnr_db", "clean_ssim", "clean_lpips"):
+            pf[k].append(None)
+    alpha = tr.alpha(i)
+    truth = gt.transient(i) if gt is not None and gt.has("transient") else None
+    if alpha is not None and truth is not None:
+        if alpha.shape != truth.shape:
+            raise InputError(f"transient alpha of frame {i} is {alpha.shape[1]}x"
+                             f"{alpha.shape[0]}, the frames are {store.width}x"
+                             f"{store.height}", tr.exr_dir)
+        pred = alpha >= ev.mask_threshold
+        pf["mask_iou"].append(mask_scores(pred, truth)["iou"])
+        for k in (("all",) if flush else ("all", "no_flush")):
+            acc.masks[k][0].append(pred)
+            acc.masks[k][1].append(truth)
+    else:
+        pf["mask_iou"].append(None)
+
+
+def _images_section(acc: _Scores, n_frames: int, ev, lp) -> dict:
+    pf, win, sig = acc.pf, ev.ssim_window_px, ev.ssim_sigma_px
+    lp_note = lp.description if lp else lpips_metric.unavailable_reason(ev.lpips_weights)
+    has_clean = any(v is not None for v in pf["clean_psnr_db"])
+    return {
+        "available": True,
+        "n_frames": n_frames,
+        "render_stride_frames": ev.render_stride_frames,
+        "ssim_definition": ssim_description(win, sig),
+        "psnr_definition": "10 log10(1 / MSE) over all pixels and channels, images in [0, 1]; "
+        "mean over frames",
+        "lpips": lp_note,
+        "composite_source": (
+            f"{RENDERS_NAME} ({acc.n_composite} of {n_frames} frames) "
+            "+ static render" if acc.n_composite else
+            "static render only: the run exported no transient field (composite = static)"),
+        "composite_vs_observed": {
+            "psnr_db": _mean(pf["psnr_db"]), "ssim": _mean(pf["ssim"]),
+            "lpips": _mean(pf["lpips"]),
+        },
+        "static_vs_clean": {
+            "available": True, "psnr_db": _mean(pf["clean_psnr_db"]),
+            "ssim": _mean(pf["clean_ssim"]), "lpips": _mean(pf["clean_lpips"]),
+        } if has_clean else _unavailable("no clean ground-truth frames"),
+        "depth_rmse_mm": float(np.sqrt(acc.sq_sum / acc.n_valid)) if acc.n_valid else None,
+        "depth_definition": "sqrt(mean((D_static - D)^2)) over every valid observed depth pixel "
+        "of the evaluated frames (pooled); static render at the estimated poses, 0 where empty",
+        "static_coverage": _mean(pf["static_coverage"]),
+        "per_frame": pf,
+    }
+
+
+def _transient_section(acc: _Scores, tr: TransientOutputs, gt: GroundTruth | None, ev) -> dict:
+    if not tr.has_alpha:
+        return _unavailable(f"the run exported no transient field ({MASK_DIR}/*.exr)")
+    if gt is None or not gt.has("transient"):
+        return _unavailable("no ground-truth transient masks")
+    if not acc.masks["all"][0]:
+        return _unavailable("no frame has both an exported alpha and a ground-truth mask")
+    transient = {"available": True, "threshold": ev.mask_threshold,
+                 "pooling": "pixels of all evaluated frames pooled"}
+    for k, (pred, truth) in acc.masks.items():
+        transient[k] = ({"n_frames": len(pred), **mask_scores(np.stack(pred), np.stack(truth))}
+                        if pred else _unavailable("no frames"))
+    return transient
+
+
 def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
                   gt: GroundTruth | None, rows: list[dict[str, str]]) -> tuple[dict, dict]:
     """PSNR / SSIM / LPIPS, depth RMSE and transient-mask scores over the processed frames."""
     ev = cfg.evaluation
-    ply = out_dir / "static_gaussians.ply"
+    ply = SequenceOutputs(out_dir).static_ply
     if not ply.is_file():
         reason = "no static_gaussians.ply"
         return _unavailable(reason), _unavailable(reason)
-    ts, P = read_tum(out_dir / "trajectory.txt")
+    ts, P = read_tum(SequenceOutputs(out_dir).trajectory)
     pose_of = {int(round(t)): T for t, T in zip(ts, P)}
     pos_of = {int(i): p for p, i in enumerate(store.frame_index)}
     frames = [int(r["frame"]) for r in rows][:: ev.render_stride_frames]
@@ -118,102 +228,16 @@ def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
     renderer = StaticRenderer(ply, store.K, store.width, store.height, cfg)
     tr = TransientOutputs(out_dir)
     lp = lpips_metric(ev.lpips_weights, renderer.device)
-    win, sig = ev.ssim_window_px, ev.ssim_sigma_px
     flush_of = (lambda i: gt.labels.get(i, {}).get("flush", 0.0) > 0.5) if gt and gt.labels \
         else (lambda i: False)
-    pf: dict[str, list] = {k: [] for k in (
-        "frame", "psnr_db", "ssim", "lpips", "depth_rmse_mm", "static_coverage",
-        "clean_psnr_db", "clean_ssim", "clean_lpips", "mask_iou")}
-    sq_sum, n_valid, n_composite = 0.0, 0, 0
-    masks = {"all": [[], []], "no_flush": [[], []]}
+    acc = _Scores()
     try:
         for i in frames:
             f = store.frame(pos_of[i])
-            obs = f.rgb.astype(np.float32) / 255.0
-            r = renderer(pose_of[i])
-            comp = tr.composite(i, r.rgb)
-            if comp is not None and comp.shape != obs.shape:
-                raise InputError(f"transient render of frame {i} is {comp.shape[1]}x"
-                                 f"{comp.shape[0]}, the frames are {store.width}x{store.height}",
-                                 tr.h5_path)
-            n_composite += comp is not None
-            comp = r.rgb if comp is None else comp
-            pf["frame"].append(i)
-            pf["psnr_db"].append(psnr(comp, obs))
-            pf["ssim"].append(ssim(comp, obs, 1.0, win, sig))
-            pf["lpips"].append(lp(comp, obs) if lp else None)
-            d2 = (r.depth[f.valid] - f.depth[f.valid]).astype(np.float64) ** 2
-            sq_sum += float(d2.sum())
-            n_valid += int(d2.size)
-            pf["depth_rmse_mm"].append(float(np.sqrt(d2.mean())) if d2.size else None)
-            pf["static_coverage"].append(float(np.mean(r.alpha > 0.5)))
-            clean = gt.clean(i) if gt is not None and gt.has("clean") else None
-            if clean is not None:
-                c = clean.astype(np.float32) / 255.0
-                pf["clean_psnr_db"].append(psnr(r.rgb, c))
-                pf["clean_ssim"].append(ssim(r.rgb, c, 1.0, win, sig))
-                pf["clean_lpips"].append(lp(r.rgb, c) if lp else None)
-            else:
-                for k in ("clean_psnr_db", "clean_ssim", "clean_lpips"):
-                    pf[k].append(None)
-            alpha = tr.alpha(i)
-            truth = gt.transient(i) if gt is not None and gt.has("transient") else None
-            if alpha is not None and truth is not None:
-                if alpha.shape != truth.shape:
-                    raise InputError(f"transient alpha of frame {i} is {alpha.shape[1]}x"
-                                     f"{alpha.shape[0]}, the frames are {store.width}x"
-                                     f"{store.height}", tr.exr_dir)
-                pred = alpha >= ev.mask_threshold
-                pf["mask_iou"].append(mask_scores(pred, truth)["iou"])
-                subsets = ("all",) if flush_of(i) else ("all", "no_flush")
-                for k in subsets:
-                    masks[k][0].append(pred)
-                    masks[k][1].append(truth)
-            else:
-                pf["mask_iou"].append(None)
+            _score_frame(i, f, renderer(pose_of[i]), tr, gt, lp, ev, flush_of(i), store, acc)
     finally:
         tr.close()
-    lp_note = lp.description if lp else lpips_metric.unavailable_reason(ev.lpips_weights)
-    has_clean = any(v is not None for v in pf["clean_psnr_db"])
-    images = {
-        "available": True,
-        "n_frames": len(frames),
-        "render_stride_frames": ev.render_stride_frames,
-        "ssim_definition": ssim_description(win, sig),
-        "psnr_definition": "10 log10(1 / MSE) over all pixels and channels, images in [0, 1]; "
-        "mean over frames",
-        "lpips": lp_note,
-        "composite_source": (
-            f"transient_renders.h5 ({n_composite} of {len(frames)} frames) "
-            "+ static render" if n_composite else
-            "static render only: the run exported no transient field (composite = static)"),
-        "composite_vs_observed": {
-            "psnr_db": _mean(pf["psnr_db"]), "ssim": _mean(pf["ssim"]),
-            "lpips": _mean(pf["lpips"]),
-        },
-        "static_vs_clean": {
-            "available": True, "psnr_db": _mean(pf["clean_psnr_db"]),
-            "ssim": _mean(pf["clean_ssim"]), "lpips": _mean(pf["clean_lpips"]),
-        } if has_clean else _unavailable("no clean ground-truth frames"),
-        "depth_rmse_mm": float(np.sqrt(sq_sum / n_valid)) if n_valid else None,
-        "depth_definition": "sqrt(mean((D_static - D)^2)) over every valid observed depth pixel "
-        "of the evaluated frames (pooled); static render at the estimated poses, 0 where empty",
-        "static_coverage": _mean(pf["static_coverage"]),
-        "per_frame": pf,
-    }
-    if not tr.has_alpha:
-        transient = _unavailable("the run exported no transient field (transient/*.exr)")
-    elif gt is None or not gt.has("transient"):
-        transient = _unavailable("no ground-truth transient masks")
-    elif not masks["all"][0]:
-        transient = _unavailable("no frame has both an exported alpha and a ground-truth mask")
-    else:
-        transient = {"available": True, "threshold": ev.mask_threshold,
-                     "pooling": "pixels of all evaluated frames pooled"}
-        for k, (pred, truth) in masks.items():
-            transient[k] = ({"n_frames": len(pred), **mask_scores(np.stack(pred), np.stack(truth))}
-                            if pred else _unavailable("no frames"))
-    return images, transient
+    return _images_section(acc, len(frames), ev, lp), _transient_section(acc, tr, gt, ev)
 
 
 def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
@@ -227,7 +251,8 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
     if not out_dir.is_dir():
         raise InputError("sequence output folder not found", out_dir)
     cfg = cfg if cfg is not None else run_config(out_dir)
-    frames_path = out_dir / "frames.csv"
+    outs = SequenceOutputs(out_dir)
+    frames_path = outs.frames_csv
     if not frames_path.is_file():
         raise InputError("no frames.csv: run the slam stage first", out_dir)
     rows = read_frames_csv(frames_path)
@@ -237,7 +262,7 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
         "ablation": {"memory": cfg.memory.enabled, "decomposition": cfg.decomposition.enabled},
         "trajectory": trajectory_metrics(out_dir),
     }
-    store_path = Path(store_path) if store_path is not None else out_dir / "frames.h5"
+    store_path = Path(store_path) if store_path is not None else outs.frame_store
     gt = None
     if store_path.is_file():
         with FrameStore(store_path) as store:
@@ -250,7 +275,7 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
         metrics["images"] = metrics["transient_masks"] = _unavailable(reason)
     metrics["ground_truth"] = str(gt.root) if gt is not None else None
     metrics["gate"] = gate_metrics(rows, gt)
-    run_info_path = out_dir / "slam_run.json"
+    run_info_path = outs.run_info
     run_info = None
     if run_info_path.is_file():
         try:
@@ -258,5 +283,5 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
         except (OSError, ValueError):
             raise InputError("not a readable JSON file", run_info_path) from None
     metrics["runtime"] = runtime_metrics(rows, run_info)
-    write_text_atomic(out_dir / METRICS_NAME, json.dumps(metrics, indent=1, allow_nan=False) + "\n")
+    write_text_atomic(outs.metrics, json.dumps(metrics, indent=1, allow_nan=False) + "\n")
     return metrics

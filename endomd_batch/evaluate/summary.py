@@ -14,9 +14,8 @@ from rich.table import Table
 
 from endomd_batch.atomic import write_text_atomic
 from endomd_batch.errors import InputError
-from endomd_batch.evaluate.sequence import METRICS_NAME
+from endomd_batch.outputs_contract import METRICS_NAME, SUMMARY_NAME, evaluated_dirs
 
-SUMMARY_NAME = "summary.csv"
 # (column, path into metrics.json, Table-1 header, decimals)
 COLUMNS: tuple[tuple[str, tuple[str, ...], str, int], ...] = (
     ("psnr_db", ("images", "composite_vs_observed", "psnr_db"), "PSNR ↑", 2),
@@ -48,7 +47,7 @@ def _get(d: dict, path: tuple[str, ...]) -> float | None:
 
 def sequence_dirs(output_root: Path) -> list[Path]:
     """Sequence folders of an output root: those holding a metrics.json, sorted by name."""
-    return sorted(p.parent for p in Path(output_root).glob(f"*/{METRICS_NAME}"))
+    return evaluated_dirs(output_root)
 
 
 def read_metrics(path: Path) -> dict:

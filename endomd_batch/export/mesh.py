@@ -17,6 +17,7 @@ import numpy as np
 from endomd_batch.atomic import atomic_path
 from endomd_batch.errors import InputError
 from endomd_batch.export.settings import ExportSettings
+from endomd_batch.outputs_contract import SequenceOutputs
 
 
 @dataclass(frozen=True)
@@ -148,18 +149,19 @@ def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> Me
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     settings: ExportSettings = cfg.export
-    for name in ("static_gaussians.ply", "trajectory.txt", "frames.csv"):
-        if not (out_dir / name).is_file():
-            raise InputError(f"{name} missing: run the slam stage first", out_dir / name)
-    rows = read_frames_csv(out_dir / "frames.csv")
-    ts, poses = read_tum(out_dir / "trajectory.txt")
+    outs = SequenceOutputs(out_dir)
+    for path in outs.slam_inputs_of_export:
+        if not path.is_file():
+            raise InputError(f"{path.name} missing: run the slam stage first", path)
+    rows = read_frames_csv(outs.frames_csv)
+    ts, poses = read_tum(outs.trajectory)
     by_frame = {int(round(t)): p for t, p in zip(ts, poses)}
     frames = [f for f in reliable_keyframes(rows, settings.max_views) if f in by_frame]
     if not frames:
-        raise InputError("no reliable keyframe with a pose: nothing to fuse", out_dir / "frames.csv")
+        raise InputError("no reliable keyframe with a pose: nothing to fuse", outs.frames_csv)
     with FrameStore(store_path) as store:
         K, width, height = store.K, store.width, store.height
-    views = render_static_views(out_dir / "static_gaussians.ply", K, width, height,
+    views = render_static_views(outs.static_ply, K, width, height,
                                 [by_frame[f] for f in frames], cfg.render, settings, device)
     mesh = fuse_tsdf(views, settings)
     mesh, removed = remove_fragments(mesh, settings)
@@ -167,7 +169,7 @@ def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> Me
     if len(mesh.triangles) == 0:
         raise InputError(f"TSDF fusion of {len(views)} rendered views gave an empty mesh "
                          "(check export.voxel_mm / trunc_mm / min_alpha)", out_dir)
-    path = out_dir / "mesh.ply"
+    path = outs.mesh
     write_mesh(path, mesh)
     return MeshResult(path, len(views), len(mesh.vertices), len(mesh.triangles), removed,
                       time.perf_counter() - t0)

@@ -22,10 +22,10 @@ import numpy as np
 from endomd_batch.atomic import atomic_path
 from endomd_batch.errors import InputError
 from endomd_batch.export.exr import mask_name, write_alpha_exr
+from endomd_batch.outputs_contract import MASK_DIR, PARTS_DIR, RENDERS_NAME
 
-MASK_DIR = "transient"
-RENDERS_NAME = "transient_renders.h5"
-PARTS_DIR = "transient_parts"
+__all__ = ["MASK_DIR", "PARTS_DIR", "RENDERS_NAME", "TransientRenders", "TransientWriter",
+           "remove_transient_outputs"]
 
 
 def _u8(x: np.ndarray) -> np.ndarray:
@@ -150,12 +150,3 @@ class TransientRenders:
 
     def close(self) -> None:
         self._f.close()
-
-
-def read_transient_renders(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(frame_index (N,), alpha (N, H, W) float32 in [0, 1], rgb (N, H, W, 3) float32)."""
-    r = TransientRenders(path)
-    try:
-        return r.frame_index, r.alpha(slice(None)), r.rgb(slice(None))
-    finally:
-        r.close()

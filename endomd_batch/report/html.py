@@ -15,8 +15,8 @@ from pathlib import Path
 from endomd_batch.atomic import write_text_atomic
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.errors import EndoMDError, InputError
-from endomd_batch.evaluate.plots import PLOTS_DIR, sequence_plots
-from endomd_batch.evaluate.sequence import METRICS_NAME, run_config
+from endomd_batch.evaluate.plots import sequence_plots
+from endomd_batch.evaluate.sequence import run_config
 from endomd_batch.evaluate.summary import (
     COLUMNS,
     TABLE1,
@@ -28,11 +28,17 @@ from endomd_batch.evaluate.summary import (
     summary_rows,
     write_summary,
 )
+from endomd_batch.outputs_contract import (
+    METRICS_NAME,
+    REPORT_DIR,
+    SUMMARY_NAME,
+    SequenceOutputs,
+)
 from endomd_batch.report.assets import PLOTLY_JS, write_plotly_js
 from endomd_batch.report.failures import SequenceState, ledger_states
 from endomd_batch.report.thumbnails import VIEWS, write_thumbnails
 
-REPORT_DIR = "report"
+__all__ = ["REPORT_DIR", "sequence_page", "write_report"]
 PLOT_CONFIG = {"displaylogo": False, "responsive": True}
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em;
@@ -270,18 +276,19 @@ def sequence_page(seq_dir: Path, page_dir: Path, state: SequenceState | None = N
     from endomd_batch.data.framestore import FrameStore
     from endomd_batch.export.frames_csv import read_frames_csv
 
-    m = read_metrics(seq_dir / METRICS_NAME)
+    outs = SequenceOutputs(seq_dir)
+    m = read_metrics(outs.metrics)
     cfg = run_config(seq_dir)
-    rows = read_frames_csv(seq_dir / "frames.csv")
+    rows = read_frames_csv(outs.frames_csv)
     figs = []
     for name, caption in FIGURES:
-        src = seq_dir / PLOTS_DIR / name
+        src = outs.plots / name
         if src.is_file():
             shutil.copyfile(src, page_dir / name)
             figs.append(f'<figure><img src="{name}" alt="{html.escape(caption)}">'
                         f'<figcaption class="note">{html.escape(caption)}</figcaption></figure>')
     sid = html.escape(seq_dir.name)
-    store_path = seq_dir / "frames.h5"
+    store_path = outs.frame_store
     store = FrameStore(store_path) if store_path.is_file() else None
     try:
         K, size = (store.K, (store.width, store.height)) if store is not None else (None, None)
@@ -318,22 +325,22 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
         write_plotly_js(report)  # the sequence pages' one script; the index needs none
         write_summary(output_root)
         rows = summary_rows(output_root)
-        shutil.copyfile(output_root / "summary.csv", report / "summary.csv")
+        shutil.copyfile(output_root / SUMMARY_NAME, report / SUMMARY_NAME)
     thumbs = set()
     for d in dirs:
         page_dir = report / d.name
         page_dir.mkdir(parents=True, exist_ok=True)
         for v in VIEWS:
             (page_dir / f"thumb_{v}.png").unlink(missing_ok=True)
-        if (d / "mesh.ply").is_file():
+        if SequenceOutputs(d).mesh.is_file():
             try:
-                write_thumbnails(d / "mesh.ply", page_dir)
+                write_thumbnails(SequenceOutputs(d).mesh, page_dir)
                 thumbs.add(d.name)
             except EndoMDError as exc:  # a damaged mesh: say so in its row, report the rest
                 states.setdefault(d.name, SequenceState(d.name, True, f"thumbnails: {exc}"))
         try:  # a damaged output (PLY, EXR, metrics) fails its own page, not the cohort's report
             if make_plots:
-                sequence_plots(d, metrics=json.loads((d / METRICS_NAME).read_text()))
+                sequence_plots(d, metrics=json.loads(SequenceOutputs(d).metrics.read_text()))
             sequence_page(d, page_dir, states.get(d.name))
         except (EndoMDError, json.JSONDecodeError) as exc:
             state = states.setdefault(d.name, SequenceState(d.name, True, f"report: {exc}"))

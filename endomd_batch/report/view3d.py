@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from endomd_batch.export.tum import read_tum
+from endomd_batch.outputs_contract import SequenceOutputs
 
 MAX_TRIANGLES = 60_000
 MAX_POINTS = 60_000
@@ -87,7 +88,7 @@ def gt_in_map_frame(out_dir: Path, metrics: dict, ts_e: np.ndarray,
     evaluation's Umeyama alignment gt ≈ T·est (metrics.json), computed here if metrics lack it."""
     from endomd_batch.evaluate.trajectory import associate, ate
 
-    gt_path = out_dir / "trajectory_gt.txt"
+    gt_path = SequenceOutputs(out_dir).trajectory_gt
     if not gt_path.is_file():
         return None
     ts_g, Q = read_tum(gt_path)
@@ -103,14 +104,14 @@ def gt_in_map_frame(out_dir: Path, metrics: dict, ts_e: np.ndarray,
 
 def scene_data(out_dir: Path, metrics: dict, max_triangles: int = MAX_TRIANGLES,
                max_points: int = MAX_POINTS) -> SceneData:
-    out_dir = Path(out_dir)
-    ts_e, P = read_tum(out_dir / "trajectory.txt")
-    mesh, n_tri = (decimated_mesh(out_dir / "mesh.ply", max_triangles)
-                   if (out_dir / "mesh.ply").is_file() else (None, 0))
+    outs = SequenceOutputs(out_dir)
+    ts_e, P = read_tum(outs.trajectory)
+    mesh, n_tri = (decimated_mesh(outs.mesh, max_triangles)
+                   if outs.mesh.is_file() else (None, 0))
     if mesh is not None and len(mesh[1]) == 0:
         mesh = None  # open3d reads a damaged PLY as an empty mesh (with a warning)
-    pts, n_pts = (gaussian_points(out_dir / "static_gaussians.ply", max_points)
-                  if (out_dir / "static_gaussians.ply").is_file() else (None, 0))
+    pts, n_pts = (gaussian_points(outs.static_ply, max_points)
+                  if outs.static_ply.is_file() else (None, 0))
     frames = [int(round(t)) for t in ts_e]
     return SceneData(mesh, n_tri, pts, n_pts, P[:, :3, 3], frames,
                      gt_in_map_frame(out_dir, metrics, ts_e, P), dict(zip(frames, P)))
