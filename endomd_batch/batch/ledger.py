@@ -24,124 +24,29 @@ import socket
 import sqlite3
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
+from endomd_batch.batch.ledger_rows import (
+    DONE,
+    FAILED,
+    FINISHED,
+    PENDING,
+    RUNNING,
+    SCHEMA_SQL,
+    SCHEMA_VERSION,
+    SKIPPED,
+    Claim,
+    JobRow,
+    WorkerId,
+    pid_alive,
+)
 from endomd_batch.errors import EndoMDError, one_line
 from endomd_batch.faults import fault_point
 from endomd_batch.job.records import OutputRecord
 from endomd_batch.outputs_contract import LEDGER_NAME
 
-SCHEMA_VERSION = 3
-
-PENDING, RUNNING, DONE, FAILED, SKIPPED = "pending", "running", "done", "failed", "skipped"
-FINISHED = (DONE, SKIPPED)  # states that let the next stage of the sequence start
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS jobs (
-    seq_id TEXT NOT NULL,
-    stage TEXT NOT NULL,
-    seq_order INTEGER NOT NULL,
-    stage_order INTEGER NOT NULL,
-    state TEXT NOT NULL,
-    outcome TEXT,              -- ran | unchanged (done jobs)
-    attempts INTEGER NOT NULL DEFAULT 0,
-    max_attempts INTEGER NOT NULL DEFAULT 3,
-    worker TEXT, device TEXT, host TEXT, pid INTEGER,
-    claimed_at REAL, heartbeat_at REAL, finished_at REAL, seconds REAL,
-    error TEXT,
-    note TEXT,                           -- what a finished job did (pairs computed, triangles)
-    input_hash TEXT, config_hash TEXT,   -- of the last success: a rerun with equal ones skips
-    n_frames INTEGER,
-    spec TEXT NOT NULL,                  -- JSON JobSpec: what a worker needs to run it
-    repair TEXT,                         -- why the last run redid a finished job (damaged output)
-    PRIMARY KEY (seq_id, stage)
-);
-CREATE TABLE IF NOT EXISTS outputs (     -- what the last success of a job wrote
-    seq_id TEXT NOT NULL, stage TEXT NOT NULL,
-    path TEXT NOT NULL,                  -- relative to the sequence's output folder
-    size INTEGER NOT NULL, sha256 TEXT NOT NULL,
-    PRIMARY KEY (seq_id, path)
-);
-CREATE TABLE IF NOT EXISTS runs (
-    run_id TEXT PRIMARY KEY, host TEXT, pid INTEGER, executor TEXT,
-    started_at REAL, heartbeat_at REAL, finished_at REAL
-);
-CREATE TABLE IF NOT EXISTS events (
-    id INTEGER PRIMARY KEY AUTOINCREMENT, at REAL NOT NULL, seq_id TEXT, stage TEXT,
-    event TEXT NOT NULL, worker TEXT, detail TEXT
-);
-"""
-
-
-@dataclass(frozen=True)
-class JobRow:
-    seq_id: str
-    stage: str
-    state: str
-    outcome: str | None
-    attempts: int
-    max_attempts: int
-    worker: str | None
-    device: str | None
-    claimed_at: float | None
-    finished_at: float | None
-    seconds: float | None
-    error: str | None
-    note: str | None
-    input_hash: str | None
-    config_hash: str | None
-    n_frames: int | None
-    spec: str
-    repair: str | None
-
-
-@dataclass(frozen=True)
-class Claim:
-    """A job a worker now holds: its spec and the hashes of its last success."""
-
-    seq_id: str
-    stage: str
-    spec: dict
-    attempt: int
-    input_hash: str | None
-    config_hash: str | None
-    outputs: tuple[OutputRecord, ...] = ()  # what its last success wrote
-
-    @property
-    def recorded(self) -> dict:
-        """What `stages.execute` compares against (plain values: Ray ships it)."""
-        return {"input_hash": self.input_hash, "config_hash": self.config_hash,
-                "outputs": [o.to_dict() for o in self.outputs]}
-
-
-@dataclass(frozen=True)
-class WorkerId:
-    name: str
-    device: str
-    pid: int
-    host: str
-
-    @classmethod
-    def this_process(cls, name: str, device: str) -> WorkerId:
-        return cls(name, device, os.getpid(), socket.gethostname())
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether a process with this pid runs on this host (a zombie counts as dead)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            # the state letter follows the parenthesised command name, which may hold spaces
-            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
+__all__ = ["DONE", "FAILED", "FINISHED", "LEDGER_NAME", "PENDING", "RUNNING", "SCHEMA_VERSION",
+           "SKIPPED", "Claim", "JobRow", "Ledger", "WorkerId", "open_existing", "pid_alive"]
 
 
 class Ledger:
@@ -163,7 +68,7 @@ class Ledger:
             # it leaves the disk's last space to the outputs and the ledger's own failure record
             self.db.execute("PRAGMA wal_autocheckpoint=16")
             with self._write():
-                for stmt in _SCHEMA.split(";"):
+                for stmt in SCHEMA_SQL.split(";"):
                     if stmt.strip():
                         self.db.execute(stmt)
                 self.db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)",

@@ -17,6 +17,12 @@ from endomd_batch.outputs_contract import TRAJECTORY_NAME, SequenceOutputs, sequ
 from endomd_batch.paths import writable_file
 
 
+def export_device(config_device: str) -> str:
+    """The run's device when this machine has it, else the CPU (reading a run's outputs back
+    gives the same mesh on either)."""
+    return str(resolve_device(config_device, fall_back_to_cpu=True))
+
+
 def sequence_dirs(path: Path) -> list[Path]:
     """`path` itself when it is a sequence output folder, else its sequence subfolders."""
     if not path.is_dir():
@@ -42,8 +48,7 @@ def export(
         cfg = load_config(SequenceOutputs(out).config, list(set_))
         spec = JobSpec(out.name, "export", "", str(out), None, None,
                        cfg.model_dump(mode="json"), force=True)
-        # the run's device when it is there; reading outputs back gives the same on the CPU
-        res = execute(spec, str(resolve_device(cfg.device, fall_back_to_cpu=True)))
+        res = execute(spec, export_device(cfg.device))
         if res.state == "failed":
             failed += 1
             print(f"error: {out.name}: {res.note}", file=sys.stderr)

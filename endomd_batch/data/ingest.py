@@ -3,7 +3,8 @@
 Decoding, undistortion and chunk compression run in a thread pool (OpenCV and zlib release the
 GIL); one thread writes the chunks in frame order. The store is written to a temporary file and
 renamed into place, so a crash leaves no partial store. A store whose recorded input fingerprint
-(files' names, sizes and mtimes, intrinsics, pose file, ingest parameters) matches is reused.
+(files' names, sizes and mtimes, intrinsics, pose file, ingest parameters but the thread count)
+matches is reused.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ from endomd_batch.data.undistort import (
     remap_rgb,
 )
 from endomd_batch.errors import InputError
+from endomd_batch.fingerprints import ingest_params_for_hash
+from endomd_batch.outputs_contract import FRAME_STORE_NAME
 from endomd_batch.paths import writable_file
 
 
@@ -158,6 +161,49 @@ def _match_intrinsics(intr: OmniIntrinsics, width: int, height: int, path: Path)
         ) from None
 
 
+def _intrinsics_path(seq_dir: Path, files: c3vd.SequenceFiles,
+                     given: str | Path | None) -> Path:
+    path = Path(given) if given else default_intrinsics_path(files.root)
+    if given is None and not path.is_file():
+        # a wrapped zip puts the sequence one level deeper: look at the dataset root too
+        alt = default_intrinsics_path(seq_dir)
+        path = alt if alt.is_file() else path
+    if not path.is_file():
+        raise InputError("camera intrinsics not found (pass --intrinsics)", path)
+    return path
+
+
+def _sheet_tags(files: c3vd.SequenceFiles, sequence_id: str) -> tuple[str, ...]:
+    """The sequence's tags in the dataset's summary sheet (none without a sheet or a row)."""
+    sheet = find_summary_sheet(files.root.parent)
+    if sheet is None:
+        return ()
+    info = read_summary_sheet(sheet).get(sequence_id)
+    return info.tags if info else ()
+
+
+def _ingest_params(settings: IngestSettings, frames: FrameRange | None,
+                   intr_native: OmniIntrinsics) -> dict:
+    """What the store records of how it was made (`ingest_params`)."""
+    return {
+        "settings": settings.model_dump(mode="json"),
+        # the range as given (no range: the default's), as before; /frame_index holds the frames
+        "frames": (frames or FrameRange()).to_dict(),
+        "intrinsics": intr_native.to_dict(),
+        "schema_version": SCHEMA_VERSION,
+    }
+
+
+def _source_hash(intr_path: Path, pose_path: Path | None):
+    """The content hash of the sources, begun with the intrinsics and the pose file (the frames'
+    files follow as they are written)."""
+    content = hashlib.blake2b(digest_size=32)
+    content.update(intr_path.read_bytes())
+    if pose_path is not None:
+        content.update(pose_path.read_bytes())
+    return content
+
+
 def ingest_sequence(
     seq_dir: str | Path,
     store_path: str | Path,
@@ -169,101 +215,37 @@ def ingest_sequence(
     force: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> IngestResult:
-    """Turn one sequence folder into a frame store at `store_path` (atomic; skipped if current)."""
+    """Turn one sequence folder into a frame store at `store_path` (atomic; skipped if current).
+
+    The store's fingerprint (and the store hash of `fingerprints.store_hash`) leave out the
+    settings that change only the speed (`ingest.workers`): another thread count reuses it."""
     t0 = time.perf_counter()
     seq_dir = Path(seq_dir)
     store_path = Path(store_path)
     files = c3vd.discover_sequence(seq_dir)
-    intr_path = Path(intrinsics_path) if intrinsics_path else default_intrinsics_path(files.root)
-    if intrinsics_path is None and not intr_path.is_file():
-        # a wrapped zip puts the sequence one level deeper: look at the dataset root too
-        alt = default_intrinsics_path(seq_dir)
-        intr_path = alt if alt.is_file() else intr_path
-    if not intr_path.is_file():
-        raise InputError("camera intrinsics not found (pass --intrinsics)", intr_path)
+    intr_path = _intrinsics_path(seq_dir, files, intrinsics_path)
     intr_native = read_intrinsics(intr_path)
     if frames is not None:
         frames = frames.checked()
     poses_all = None if files.pose_path is None else c3vd.read_poses(files.pose_path)
     ids = select_frames(files, frames, None if poses_all is None else len(poses_all))
     sequence_id = sequence_id or files.root.name
-    if tags is None:
-        sheet = find_summary_sheet(files.root.parent)
-        tags = ()
-        if sheet is not None:
-            info = read_summary_sheet(sheet).get(sequence_id)
-            tags = info.tags if info else ()
-
-    used = [f for i in ids for f in (files.rgb[i], files.depth[i])]
-    params = {
-        "settings": settings.model_dump(mode="json"),
-        # the range as given (no range: the default's), as before; /frame_index holds the frames
-        "frames": (frames or FrameRange()).to_dict(),
-        "intrinsics": intr_native.to_dict(),
-        "schema_version": SCHEMA_VERSION,
-    }
-    fp_files = used + ([files.pose_path] if files.pose_path else [])
-    fingerprint = _fingerprint(fp_files, params)
+    tags = _sheet_tags(files, sequence_id) if tags is None else tags
+    params = _ingest_params(settings, frames, intr_native)
+    fp_files = [f for i in ids for f in (files.rgb[i], files.depth[i])] + (
+        [files.pose_path] if files.pose_path else [])
+    fingerprint = _fingerprint(fp_files, ingest_params_for_hash(params))
     if not force and store_path.is_file() and _store_fingerprint(store_path) == fingerprint:
-        n = len(ids)
-        return IngestResult(store_path, True, n, time.perf_counter() - t0)
+        return IngestResult(store_path, True, len(ids), time.perf_counter() - t0)
     # only a store that will be written needs a writable place (a current one is not touched)
-    writable_file(store_path, "frame store", example="frames.h5")
-    content = hashlib.blake2b(digest_size=32)
-    content.update(intr_path.read_bytes())
-    if files.pose_path is not None:
-        content.update(files.pose_path.read_bytes())
-    workers = settings.workers or (os.cpu_count() or 1)
-    # A few evenly spaced frames give the corner mask; they are decoded once, first, and kept
-    # for the main pass. The pool decodes ahead while the mask and the remap tables are made.
-    k = min(settings.fov_mask_frames, len(ids))
-    sample_ids = sorted({ids[int(j)] for j in np.linspace(0, len(ids) - 1, k).round()})
-    tables_ready: Future[_Geometry] = Future()
-
-    def work(i: int, sample: Future[_Decoded] | None) -> tuple[tuple[bytes, ...], bytes, bytes]:
-        d = sample.result() if sample is not None else _decode(files, i)
-        return _finish_frame(d, tables_ready.result(), settings, writer), d.rgb_hash, d.depth_hash
-
+    writable_file(store_path, "frame store", example=FRAME_STORE_NAME)
+    content = _source_hash(intr_path, files.pose_path)
     with atomic_path(store_path) as tmp:
         writer = FrameStoreWriter(tmp, len(ids), settings.width_px, settings.height_px,
                                   settings.compression, settings.compression_level)
-        pending: deque[Future] = deque()
         try:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                try:
-                    # queued first, so no worker waits for the tables before they are all taken
-                    samples = {i: pool.submit(_decode, files, i) for i in sample_ids}
-                    sample_list = list(samples.values())
-                    order = iter(ids)
-
-                    def submit_next() -> None:
-                        i = next(order, None)
-                        if i is not None:
-                            pending.append(pool.submit(work, i, samples.pop(i, None)))
-
-                    for _ in range(2 * workers):
-                        submit_next()
-                    try:
-                        geom = _geometry([f.result() for f in sample_list], intr_native,
-                                         intr_path, settings)
-                    except BaseException as exc:
-                        tables_ready.set_exception(exc)
-                        raise
-                    tables_ready.set_result(geom)
-                    del sample_list
-                    done = 0
-                    while pending:
-                        chunks, hr, hd = pending.popleft().result()
-                        writer.write_encoded(done, chunks)
-                        content.update(hr)
-                        content.update(hd)
-                        done += 1
-                        if progress is not None:
-                            progress(done, len(ids))
-                        submit_next()
-                finally:
-                    for f in pending:  # after an error: drop the frames not yet started
-                        f.cancel()
+            geom = _write_frames(files, ids, intr_native, intr_path, settings, writer, content,
+                                 progress)
             pinhole = geom.tables.pinhole
             writer.finish(
                 K=pinhole.K,
@@ -283,6 +265,61 @@ def ingest_sequence(
         finally:
             writer.close()
     return IngestResult(store_path, False, len(ids), time.perf_counter() - t0)
+
+
+def _write_frames(files: c3vd.SequenceFiles, ids: list[int], intr_native: OmniIntrinsics,
+                  intr_path: Path, settings: IngestSettings, writer: FrameStoreWriter,
+                  content, progress: Callable[[int, int], None] | None) -> _Geometry:
+    """Decode, undistort and compress the frames `ids` in a thread pool and write them in order
+    (their files' hashes into `content`); returns the geometry the sampled frames gave."""
+    workers = settings.workers or (os.cpu_count() or 1)
+    # A few evenly spaced frames give the corner mask; they are decoded once, first, and kept
+    # for the main pass. The pool decodes ahead while the mask and the remap tables are made.
+    k = min(settings.fov_mask_frames, len(ids))
+    sample_ids = sorted({ids[int(j)] for j in np.linspace(0, len(ids) - 1, k).round()})
+    tables_ready: Future[_Geometry] = Future()
+
+    def work(i: int, sample: Future[_Decoded] | None) -> tuple[tuple[bytes, ...], bytes, bytes]:
+        d = sample.result() if sample is not None else _decode(files, i)
+        return _finish_frame(d, tables_ready.result(), settings, writer), d.rgb_hash, d.depth_hash
+
+    pending: deque[Future] = deque()
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        try:
+            # queued first, so no worker waits for the tables before they are all taken
+            samples = {i: pool.submit(_decode, files, i) for i in sample_ids}
+            sample_list = list(samples.values())
+            order = iter(ids)
+
+            def submit_next() -> None:
+                i = next(order, None)
+                if i is not None:
+                    pending.append(pool.submit(work, i, samples.pop(i, None)))
+
+            for _ in range(2 * workers):
+                submit_next()
+            try:
+                geom = _geometry([f.result() for f in sample_list], intr_native,
+                                 intr_path, settings)
+            except BaseException as exc:
+                tables_ready.set_exception(exc)
+                raise
+            tables_ready.set_result(geom)
+            del sample_list
+            done = 0
+            while pending:
+                chunks, hr, hd = pending.popleft().result()
+                writer.write_encoded(done, chunks)
+                content.update(hr)
+                content.update(hd)
+                done += 1
+                if progress is not None:
+                    progress(done, len(ids))
+                submit_next()
+        finally:
+            for f in pending:  # after an error: drop the frames not yet started
+                f.cancel()
+    return geom
 
 
 @dataclass(frozen=True)

@@ -168,19 +168,10 @@ def _default_camera(data: SceneData, pts: np.ndarray, lo: np.ndarray, hi: np.nda
                 up=dict(x=float(up_box[0]), y=float(up_box[1]), z=float(up_box[2])))
 
 
-def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
-                size: tuple[int, int] | None):
-    """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both, as a figure
-    dict (serialise with validate=False)."""
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
-
-    fig = make_subplots(rows=1, cols=2, specs=[[{"type": "scene"}, {"type": "scene"}]],
-                        horizontal_spacing=0.01, subplot_titles=(
-                            "mesh.ply — lit colours (as the scope saw)",
-                            "Gaussian centres — stored colour (albedo)"))
-    # the two big layers are plain trace dicts with base64 typed arrays: plotly's validators
-    # check colour strings one by one (15 s for 60k markers), and these are built right here
+def _heavy_traces(data: SceneData) -> list[dict]:
+    """The mesh and the Gaussian centres as plain trace dicts with base64 typed arrays: plotly's
+    validators check colour strings one by one (15 s for 60k markers), and these are built right
+    here."""
     heavy = []
     if data.mesh is not None:
         v, t, c = data.mesh
@@ -197,6 +188,13 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
             z=_typed(p[:, 2]), mode="markers", marker=dict(size=2, color=_hex(c)),
             name=f"Gaussian centres ({len(p)})", legendgroup="gauss", showlegend=True,
             hoverinfo="skip"))
+    return heavy
+
+
+def _trajectory_layers(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
+                       size: tuple[int, int] | None) -> list[tuple]:
+    """(name, group, xyz, style) of every layer drawn in both scenes: the trajectories, the
+    frames' events and the keyframe frusta."""
     layers = []  # (name, group, xyz, style) drawn in both scenes
     layers.append(("estimated trajectory", "est", data.est,
                    dict(mode="lines", line=dict(color="#1f77b4", width=5))))
@@ -233,12 +231,11 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
         lines = frustum_lines(kf, K, size[0], size[1], depth)
         layers.append((f"keyframe frusta ({len(kf)})", "kf", lines,
                        dict(mode="lines", line=dict(color="#9467bd", width=2))))
-    for name, group, xyz, style in layers:
-        for col in (1, 2):
-            fig.add_trace(go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], name=name,
-                                       legendgroup=group, showlegend=col == 1,
-                                       hoverinfo="skip" if group == "kf" else "name", **style),
-                          row=1, col=col)
+    return layers
+
+
+def _scene_layout(data: SceneData) -> dict:
+    """Axes, aspect and camera shared by both scenes: the bounds of everything drawn."""
     bounds = [data.est] + ([data.mesh[0]] if data.mesh is not None else []) + \
              ([data.points[0]] if data.points is not None else [])
     allp = np.concatenate(bounds)
@@ -251,6 +248,29 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
     scene = dict(xaxis=axis["x"], yaxis=axis["y"], zaxis=axis["z"], aspectmode="manual",
                  aspectratio=dict(x=float(ratio[0]), y=float(ratio[1]), z=float(ratio[2])),
                  camera=_default_camera(data, allp, lo, hi, ratio))
+    return scene
+
+
+def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
+                size: tuple[int, int] | None):
+    """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both, as a figure
+    dict (serialise with validate=False)."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    fig = make_subplots(rows=1, cols=2, specs=[[{"type": "scene"}, {"type": "scene"}]],
+                        horizontal_spacing=0.01, subplot_titles=(
+                            "mesh.ply — lit colours (as the scope saw)",
+                            "Gaussian centres — stored colour (albedo)"))
+    heavy = _heavy_traces(data)
+    layers = _trajectory_layers(data, rows, K, size)
+    for name, group, xyz, style in layers:
+        for col in (1, 2):
+            fig.add_trace(go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], name=name,
+                                       legendgroup=group, showlegend=col == 1,
+                                       hoverinfo="skip" if group == "kf" else "name", **style),
+                          row=1, col=col)
+    scene = _scene_layout(data)
     buttons = []
     if data.mesh is not None:
         buttons = [dict(label=label, method="restyle", args=[{"opacity": op}, [0]])
