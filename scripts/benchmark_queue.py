@@ -28,8 +28,9 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from endomd_batch.batch.cohort import RunOptions, run_cohort, synthesize_missing  # noqa: E402
-from endomd_batch.batch.ledger import LEDGER_NAME, Ledger  # noqa: E402
+from endomd_batch.batch.ledger import Ledger  # noqa: E402
 from endomd_batch.batch.manifest import load_manifest  # noqa: E402
+from endomd_batch.outputs_contract import LEDGER_NAME  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -23,6 +23,7 @@ from rich.text import Text
 from endomd_batch.batch.cohort import RunOptions, run_cohort
 from endomd_batch.batch.manifest import load_manifest
 from endomd_batch.batch.workers import Event
+from endomd_batch.outputs_contract import SUMMARY_NAME
 
 
 class _FramesPerSecond(ProgressColumn):
@@ -103,7 +104,7 @@ def _print_summary(output_root: Path, console: Console) -> None:
     console.print(write_summary(output_root))
     if is_ablation(rows):
         console.print(table2(rows))
-    console.print(f"{output_root / 'summary.csv'}")
+    console.print(f"{output_root / SUMMARY_NAME}")
 
 
 def process(

@@ -6,8 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from endomd_batch.batch.ledger import FAILED, FINISHED, LEDGER_NAME, open_existing
+from endomd_batch.batch.ledger import FAILED, FINISHED, open_existing
 from endomd_batch.errors import EndoMDError
+from endomd_batch.outputs_contract import LEDGER_NAME
 
 
 @dataclass(frozen=True)

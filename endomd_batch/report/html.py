@@ -361,7 +361,7 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
             "depth render at the estimated poses vs observed depth; ATE: camera centres after "
             "SE(3) Umeyama alignment; std: sample standard deviation over sequences; n/a: not "
             "available (the reason is in the sequence's metrics). "
-            + ('<a href="summary.csv">summary.csv</a>' if dirs else "") + "</p>")
+            + (f'<a href="{SUMMARY_NAME}">{SUMMARY_NAME}</a>' if dirs else "") + "</p>")
     if rows and is_ablation(rows):
         body += "<h2>Ablation (the paper's Table 2 layout)</h2>" + _ablation_table(rows)
     index = report / "index.html"
