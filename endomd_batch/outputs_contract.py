@@ -37,11 +37,13 @@ REPORT_DIR = "report"
 # The files each stage owns, as globs relative to the sequence folder: a damaged file names the
 # stage that redoes it. Not `checkpoints/` nor the transient parts (resume state, replaced as the
 # SLAM runs), nor the matcher cache (derivable, checked in full before each use), nor plots.
+# The SLAM's outputs a finished run always has (the slam job is not skipped without them);
+# ground truth, the run info and the transient field come on top.
+SLAM_REQUIRED = (TRAJECTORY_NAME, FRAMES_CSV_NAME, STATIC_PLY_NAME, CONFIG_NAME)
 STAGE_FILES: dict[str, tuple[str, ...]] = {
     "ingest": (FRAME_STORE_NAME,),
     "match": (),
-    "slam": (TRAJECTORY_NAME, TRAJECTORY_GT_NAME, FRAMES_CSV_NAME, STATIC_PLY_NAME, CONFIG_NAME,
-             RUN_INFO_NAME, RENDERS_NAME, f"{MASK_DIR}/*.exr"),
+    "slam": (*SLAM_REQUIRED, TRAJECTORY_GT_NAME, RUN_INFO_NAME, RENDERS_NAME, f"{MASK_DIR}/*.exr"),
     "export": (MESH_NAME,),
     "evaluate": (METRICS_NAME,),
 }

@@ -31,19 +31,21 @@ def _stress_copy(src: Path, dst: Path, scale_mesh: int, gaussians: int) -> Path:
     import open3d as o3d
     from plyfile import PlyData, PlyElement
 
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("checkpoints", "*.matches.*"))
+    from endomd_batch.outputs_contract import CHECKPOINT_DIR, SequenceOutputs
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(CHECKPOINT_DIR, "*.matches.*"))
     if scale_mesh:
-        m = o3d.io.read_triangle_mesh(str(dst / "mesh.ply"))
+        m = o3d.io.read_triangle_mesh(str(SequenceOutputs(dst).mesh))
         m = m.subdivide_midpoint(number_of_iterations=scale_mesh)
-        o3d.io.write_triangle_mesh(str(dst / "mesh.ply"), m, write_ascii=False)
+        o3d.io.write_triangle_mesh(str(SequenceOutputs(dst).mesh), m, write_ascii=False)
     if gaussians:
-        v = PlyData.read(str(dst / "static_gaussians.ply"))["vertex"].data
+        v = PlyData.read(str(SequenceOutputs(dst).static_ply))["vertex"].data
         big = np.concatenate([v] * (gaussians // len(v) + 1))[:gaussians].copy()
         rng = np.random.default_rng(0)
         for c in "xyz":
             big[c] += rng.normal(0, 0.3, len(big)).astype(np.float32)
         PlyData([PlyElement.describe(big, "vertex")], text=False,
-                byte_order="<").write(str(dst / "static_gaussians.ply"))
+                byte_order="<").write(str(SequenceOutputs(dst).static_ply))
     return dst
 
 
@@ -61,6 +63,7 @@ def main() -> None:
     from endomd_batch.evaluate.groundtruth import default_gt_dir, read_labels
     from endomd_batch.evaluate.sequence import run_config
     from endomd_batch.export.frames_csv import read_frames_csv
+    from endomd_batch.outputs_contract import SequenceOutputs
     from endomd_batch.report.html import sequence_page
     from endomd_batch.report.lens import lens_timeline
     from endomd_batch.report.thumbnails import write_thumbnails
@@ -72,7 +75,7 @@ def main() -> None:
             seq = _stress_copy(seq, Path(tmp) / seq.name, args.scale_mesh, args.gaussians)
         page_dir = Path(tmp) / "page"
         page_dir.mkdir()
-        rows = read_frames_csv(seq / "frames.csv")
+        rows = read_frames_csv(SequenceOutputs(seq).frames_csv)
         cfg = run_config(seq)
         out = []
 
@@ -83,11 +86,11 @@ def main() -> None:
             return res
 
         (_, tri, _), n_tri = timed("decimate mesh (3D view)",
-                                   lambda: decimated_mesh(seq / "mesh.ply"))
+                                   lambda: decimated_mesh(SequenceOutputs(seq).mesh))
         (pts, _), n_g = timed("Gaussian centres", lambda: gaussian_points(
-            seq / "static_gaussians.ply"))
-        timed("three thumbnails", lambda: write_thumbnails(seq / "mesh.ply", page_dir))
-        with FrameStore(seq / "frames.h5") as store:
+            SequenceOutputs(seq).static_ply))
+        timed("three thumbnails", lambda: write_thumbnails(SequenceOutputs(seq).mesh, page_dir))
+        with FrameStore(SequenceOutputs(seq).frame_store) as store:
             gt = default_gt_dir(store.attrs, seq.name)
         labels = read_labels(gt / "labels.csv") if gt and (gt / "labels.csv").is_file() else None
         timed(f"lens timeline ({len(rows)} EXRs)", lambda: lens_timeline(seq, rows, cfg, labels))

@@ -42,6 +42,7 @@ def child(args: argparse.Namespace) -> None:
     from endomd_batch.config import load_config
     from endomd_batch.export.frames_csv import read_frames_csv
     from endomd_batch.job.slam_stage import run_slam_stage
+    from endomd_batch.outputs_contract import SequenceOutputs
 
     overrides = [f"device={args.device}", *args.set, f"render.backend={args.backend}"]
     if args.iterations is not None:
@@ -51,7 +52,7 @@ def child(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     run_slam_stage(Path(args.store), out, cfg)
     wall = time.perf_counter() - t0
-    rows = read_frames_csv(out / "frames.csv")[1:]  # first frame: initialisation, warm-up
+    rows = read_frames_csv(SequenceOutputs(out).frames_csv)[1:]  # first frame: initialisation, warm-up
     track = [float(r["track_ms"]) / 1000 for r in rows]
     mapping = [float(r["map_ms"]) / 1000 for r in rows]
     res = {

@@ -161,6 +161,7 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     assert jobs["slam"]["outcome"] == "ran"
     assert jobs["slam"]["repair"].startswith("redone: static_gaussians.ply size 1000 B")
     assert "resumed after frame 9" in jobs["slam"]["note"]  # from its checkpoint, not frame 0
+    assert "redone" not in jobs["slam"]["note"]  # the repair is kept once, in its own column
     # export reruns for its new input (frames.csv's timings) and says its mesh was damaged too
     assert jobs["export"]["repair"] == "redone: mesh.ply content differs from the ledger's (same size)"
     assert jobs["ingest"]["outcome"] == "unchanged" and jobs["match"]["outcome"] == "unchanged"
@@ -182,5 +183,6 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     res = _process(manifest)
     assert res.returncode == 0, res.stderr[-2000:]
     assert _jobs(root)["ingest"]["repair"].startswith("redone: frames.h5 size 4 B")
+    assert _jobs(root)["ingest"]["note"] is None
     assert _jobs(root)["slam"]["outcome"] == "unchanged"  # the same frames: nothing downstream
     assert_same_outputs(tmp_path / "ref", seq)

@@ -32,7 +32,7 @@ from endomd_batch.fingerprints import (
 )
 from endomd_batch.job.records import Damage, describe, record, verify
 from endomd_batch.job.spec import JobResult, JobSpec, Progress, Recorded
-from endomd_batch.outputs_contract import MASK_DIR, RENDERS_NAME, SequenceOutputs
+from endomd_batch.outputs_contract import MASK_DIR, RENDERS_NAME, SLAM_REQUIRED, SequenceOutputs
 
 
 @dataclass(frozen=True)
@@ -164,7 +164,7 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
     outs = SequenceOutputs(spec.out_dir)
     ih = _store_hash(outs.frame_store)
     ch = slam_config_hash(spec.config)
-    required = [outs.trajectory, outs.frames_csv, outs.static_ply, outs.config]
+    required = [outs.root / name for name in SLAM_REQUIRED]
     unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
