@@ -29,9 +29,8 @@ from endomd_batch.job.spec import JobResult, JobSpec
 
 def _task(spec: dict, device: str, recorded: dict, threads: int) -> dict:
     """Runs inside a Ray worker process: one job, its result as a plain dict."""
-    set_thread_count(threads)
-    from endomd_batch.job.stages import execute  # after the thread count: it loads torch
-  # as the local workers do, so both give the same results
+    set_thread_count(threads)  # as the local workers do, so both give the same results
+    from endomd_batch.job.stages import execute  # its stages load torch: after the threads
     if device.startswith("cuda"):
         device = "cuda"  # Ray sets CUDA_VISIBLE_DEVICES to the GPU it granted
     return asdict(execute(JobSpec.from_dict(spec), device, recorded))

@@ -146,7 +146,7 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                 spawned_at: float) -> None:
     """The body of one worker process."""
     set_thread_count(plan.threads)
-    from endomd_batch.job.stages import execute  # after the thread count: it loads torch
+    from endomd_batch.job.stages import execute  # its stages load torch: after the threads
 
     path = Path(ledger_path)
     wid = WorkerId.this_process(f"{plan.name}-{os.getpid()}", plan.device)

@@ -225,8 +225,7 @@ def ingest_sequence(
     files = c3vd.discover_sequence(seq_dir)
     intr_path = _intrinsics_path(seq_dir, files, intrinsics_path)
     intr_native = read_intrinsics(intr_path)
-    if frames is not None:
-        frames = frames.checked()
+    frames = frames.checked() if frames is not None else None
     poses_all = None if files.pose_path is None else c3vd.read_poses(files.pose_path)
     ids = select_frames(files, frames, None if poses_all is None else len(poses_all))
     sequence_id = sequence_id or files.root.name
