@@ -7,10 +7,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from endomd_batch.batch.slam_stage import SlamStageResult, run_slam_stage
 from endomd_batch.config import IngestSettings, load_config
 from endomd_batch.data.ingest import ingest_sequence
 from endomd_batch.data.synth import SynthSpec, generate_sequence
+from endomd_batch.job.slam_stage import SlamStageResult, run_slam_stage
 
 
 class Interrupt(Exception):

@@ -9,10 +9,10 @@ import pytest
 import torch
 from slamfactory import Interrupt, reference_fixture, store_fixture
 
-from endomd_batch.batch.slam_stage import run_slam_stage
 from endomd_batch.config import load_config
 from endomd_batch.export.exr import read_exr_channels
 from endomd_batch.export.frames_csv import read_frames_csv
+from endomd_batch.job.slam_stage import run_slam_stage
 from endomd_batch.splat.ply import read_ply
 
 pytestmark = pytest.mark.slow

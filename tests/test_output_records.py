@@ -15,7 +15,8 @@ import pytest
 from cohortfactory import assert_same_outputs, make_dataset, write_cohort
 
 from endomd_batch.batch.ledger import SCHEMA_VERSION, Ledger, WorkerId
-from endomd_batch.batch.outputs import OutputRecord, file_sha256, record, verify, verify_cohort
+from endomd_batch.fingerprints import file_sha256
+from endomd_batch.job.records import OutputRecord, record, verify, verify_cohort
 
 ENV = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", COLUMNS="250")
 
@@ -160,6 +161,7 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     assert jobs["slam"]["outcome"] == "ran"
     assert jobs["slam"]["repair"].startswith("redone: static_gaussians.ply size 1000 B")
     assert "resumed after frame 9" in jobs["slam"]["note"]  # from its checkpoint, not frame 0
+    assert "redone" not in jobs["slam"]["note"]  # the repair is kept once, in its own column
     # export reruns for its new input (frames.csv's timings) and says its mesh was damaged too
     assert jobs["export"]["repair"] == "redone: mesh.ply content differs from the ledger's (same size)"
     assert jobs["ingest"]["outcome"] == "unchanged" and jobs["match"]["outcome"] == "unchanged"
@@ -181,5 +183,6 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     res = _process(manifest)
     assert res.returncode == 0, res.stderr[-2000:]
     assert _jobs(root)["ingest"]["repair"].startswith("redone: frames.h5 size 4 B")
+    assert _jobs(root)["ingest"]["note"] is None
     assert _jobs(root)["slam"]["outcome"] == "unchanged"  # the same frames: nothing downstream
     assert_same_outputs(tmp_path / "ref", seq)

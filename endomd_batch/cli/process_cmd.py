@@ -23,7 +23,7 @@ from rich.text import Text
 from endomd_batch.batch.cohort import RunOptions, run_cohort
 from endomd_batch.batch.manifest import load_manifest
 from endomd_batch.batch.workers import Event
-from endomd_batch.cli.app import app
+from endomd_batch.outputs_contract import SUMMARY_NAME
 
 
 class _FramesPerSecond(ProgressColumn):
@@ -104,10 +104,9 @@ def _print_summary(output_root: Path, console: Console) -> None:
     console.print(write_summary(output_root))
     if is_ablation(rows):
         console.print(table2(rows))
-    console.print(f"{output_root / 'summary.csv'}")
+    console.print(f"{output_root / SUMMARY_NAME}")
 
 
-@app.command()
 def process(
     manifest: Path = typer.Argument(..., help="Cohort manifest (YAML)."),
     set_: list[str] = typer.Option([], "--set", help="Override a setting for every sequence."),

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from endomd_batch.export.tum import read_tum
+from endomd_batch.outputs_contract import SequenceOutputs
 
 MAX_TRIANGLES = 60_000
 MAX_POINTS = 60_000
@@ -87,7 +88,7 @@ def gt_in_map_frame(out_dir: Path, metrics: dict, ts_e: np.ndarray,
     evaluation's Umeyama alignment gt ≈ T·est (metrics.json), computed here if metrics lack it."""
     from endomd_batch.evaluate.trajectory import associate, ate
 
-    gt_path = out_dir / "trajectory_gt.txt"
+    gt_path = SequenceOutputs(out_dir).trajectory_gt
     if not gt_path.is_file():
         return None
     ts_g, Q = read_tum(gt_path)
@@ -103,14 +104,14 @@ def gt_in_map_frame(out_dir: Path, metrics: dict, ts_e: np.ndarray,
 
 def scene_data(out_dir: Path, metrics: dict, max_triangles: int = MAX_TRIANGLES,
                max_points: int = MAX_POINTS) -> SceneData:
-    out_dir = Path(out_dir)
-    ts_e, P = read_tum(out_dir / "trajectory.txt")
-    mesh, n_tri = (decimated_mesh(out_dir / "mesh.ply", max_triangles)
-                   if (out_dir / "mesh.ply").is_file() else (None, 0))
+    outs = SequenceOutputs(out_dir)
+    ts_e, P = read_tum(outs.trajectory)
+    mesh, n_tri = (decimated_mesh(outs.mesh, max_triangles)
+                   if outs.mesh.is_file() else (None, 0))
     if mesh is not None and len(mesh[1]) == 0:
         mesh = None  # open3d reads a damaged PLY as an empty mesh (with a warning)
-    pts, n_pts = (gaussian_points(out_dir / "static_gaussians.ply", max_points)
-                  if (out_dir / "static_gaussians.ply").is_file() else (None, 0))
+    pts, n_pts = (gaussian_points(outs.static_ply, max_points)
+                  if outs.static_ply.is_file() else (None, 0))
     frames = [int(round(t)) for t in ts_e]
     return SceneData(mesh, n_tri, pts, n_pts, P[:, :3, 3], frames,
                      gt_in_map_frame(out_dir, metrics, ts_e, P), dict(zip(frames, P)))
@@ -167,19 +168,10 @@ def _default_camera(data: SceneData, pts: np.ndarray, lo: np.ndarray, hi: np.nda
                 up=dict(x=float(up_box[0]), y=float(up_box[1]), z=float(up_box[2])))
 
 
-def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
-                size: tuple[int, int] | None):
-    """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both, as a figure
-    dict (serialise with validate=False)."""
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
-
-    fig = make_subplots(rows=1, cols=2, specs=[[{"type": "scene"}, {"type": "scene"}]],
-                        horizontal_spacing=0.01, subplot_titles=(
-                            "mesh.ply — lit colours (as the scope saw)",
-                            "Gaussian centres — stored colour (albedo)"))
-    # the two big layers are plain trace dicts with base64 typed arrays: plotly's validators
-    # check colour strings one by one (15 s for 60k markers), and these are built right here
+def _heavy_traces(data: SceneData) -> list[dict]:
+    """The mesh and the Gaussian centres as plain trace dicts with base64 typed arrays: plotly's
+    validators check colour strings one by one (15 s for 60k markers), and these are built right
+    here."""
     heavy = []
     if data.mesh is not None:
         v, t, c = data.mesh
@@ -196,6 +188,13 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
             z=_typed(p[:, 2]), mode="markers", marker=dict(size=2, color=_hex(c)),
             name=f"Gaussian centres ({len(p)})", legendgroup="gauss", showlegend=True,
             hoverinfo="skip"))
+    return heavy
+
+
+def _trajectory_layers(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
+                       size: tuple[int, int] | None) -> list[tuple]:
+    """(name, group, xyz, style) of every layer drawn in both scenes: the trajectories, the
+    frames' events and the keyframe frusta."""
     layers = []  # (name, group, xyz, style) drawn in both scenes
     layers.append(("estimated trajectory", "est", data.est,
                    dict(mode="lines", line=dict(color="#1f77b4", width=5))))
@@ -232,12 +231,11 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
         lines = frustum_lines(kf, K, size[0], size[1], depth)
         layers.append((f"keyframe frusta ({len(kf)})", "kf", lines,
                        dict(mode="lines", line=dict(color="#9467bd", width=2))))
-    for name, group, xyz, style in layers:
-        for col in (1, 2):
-            fig.add_trace(go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], name=name,
-                                       legendgroup=group, showlegend=col == 1,
-                                       hoverinfo="skip" if group == "kf" else "name", **style),
-                          row=1, col=col)
+    return layers
+
+
+def _scene_layout(data: SceneData) -> dict:
+    """Axes, aspect and camera shared by both scenes: the bounds of everything drawn."""
     bounds = [data.est] + ([data.mesh[0]] if data.mesh is not None else []) + \
              ([data.points[0]] if data.points is not None else [])
     allp = np.concatenate(bounds)
@@ -250,6 +248,29 @@ def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | Non
     scene = dict(xaxis=axis["x"], yaxis=axis["y"], zaxis=axis["z"], aspectmode="manual",
                  aspectratio=dict(x=float(ratio[0]), y=float(ratio[1]), z=float(ratio[2])),
                  camera=_default_camera(data, allp, lo, hi, ratio))
+    return scene
+
+
+def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
+                size: tuple[int, int] | None):
+    """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both, as a figure
+    dict (serialise with validate=False)."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    fig = make_subplots(rows=1, cols=2, specs=[[{"type": "scene"}, {"type": "scene"}]],
+                        horizontal_spacing=0.01, subplot_titles=(
+                            "mesh.ply — lit colours (as the scope saw)",
+                            "Gaussian centres — stored colour (albedo)"))
+    heavy = _heavy_traces(data)
+    layers = _trajectory_layers(data, rows, K, size)
+    for name, group, xyz, style in layers:
+        for col in (1, 2):
+            fig.add_trace(go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], name=name,
+                                       legendgroup=group, showlegend=col == 1,
+                                       hoverinfo="skip" if group == "kf" else "name", **style),
+                          row=1, col=col)
+    scene = _scene_layout(data)
     buttons = []
     if data.mesh is not None:
         buttons = [dict(label=label, method="restyle", args=[{"opacity": op}, [0]])
