@@ -84,11 +84,9 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--max-lines", type=int, default=400)
-    ap.add_argument("--max-function-lines", type=int, default=60)
-    args = ap.parse_args()
+def scan(max_lines: int = 400, max_function_lines: int = 60
+         ) -> tuple[int, list[list[str]], list[tuple[int, str]], list[tuple[int, str]]]:
+    """(modules read, import cycles, modules over max_lines, functions over max_function_lines)."""
     files = sorted((ROOT / PACKAGE).rglob("*.py"))
     modules = {module_name(p) for p in files}
     graph: dict[str, set[str]] = {}
@@ -101,15 +99,23 @@ def main() -> int:
         graph[name] = {m for m in imported_modules(tree, name, modules)
                        if not (p.name == "__init__.py" and m.startswith(name + "."))}
         n_lines = len(text.splitlines())
-        if n_lines > args.max_lines:
+        if n_lines > max_lines:
             long_modules.append((n_lines, str(p.relative_to(ROOT))))
         for node in ast.walk(tree):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 length = node.end_lineno - node.lineno + 1
-                if length > args.max_function_lines:
+                if length > max_function_lines:
                     long_functions.append((length, f"{p.relative_to(ROOT)}:{node.lineno} {node.name}"))
-    found = cycles(graph)
-    print(f"{len(files)} modules; import cycles: {len(found)}; modules over {args.max_lines} "
+    return len(files), cycles(graph), long_modules, long_functions
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--max-lines", type=int, default=400)
+    ap.add_argument("--max-function-lines", type=int, default=60)
+    args = ap.parse_args()
+    n_files, found, long_modules, long_functions = scan(args.max_lines, args.max_function_lines)
+    print(f"{n_files} modules; import cycles: {len(found)}; modules over {args.max_lines} "
           f"lines: {len(long_modules)}; functions over {args.max_function_lines} lines: "
           f"{len(long_functions)}")
     for comp in found:

@@ -1,4 +1,4 @@
-"""The transient field (Eq. 6–9): initialisation, separation objective, recycling, transient-only
+"""The transient field (Eq. 6–10): initialisation, separation objective, recycling, transient-only
 fitting, carrying between frames, the EXR masks, and a debris blob on a tiny moving scene."""
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def test_composite_is_eq6_and_the_loss_has_the_separation_terms(camera, one_torc
 
 def test_separation_gradients_push_transient_alpha_down_and_static_alpha_up(camera,
                                                                            one_torch_thread):
-    """Where the static field already explains the frame, only Eq. 7's separation terms act:
+    """Where the static field already explains the frame, only Eq. 7–8's separation terms act:
     descent lowers every transient opacity and raises the static ones."""
     cfg = _cfg("mapping.lambda_rgb=0", "mapping.lambda_depth=0")
     mapper = _mapper(cfg, camera)
@@ -360,7 +360,7 @@ def test_occlusion_aware_static_keeps_covered_depth_out_of_the_static_field(came
 @pytest.mark.parametrize("carry", [True, False])
 def test_alpha_carry_starts_each_gaussian_at_the_previous_frames_alpha(carry, camera,
                                                                        one_torch_thread):
-    """carry_as = alpha: frame t's set is drawn afresh (Eq. 8) and each Gaussian starts at the
+    """carry_as = alpha: frame t's set is drawn afresh (Eq. 9) and each Gaussian starts at the
     previous frame's α^t at its pixel, floored at the small initial opacity."""
     cfg = _cfg("mapping.iterations=0", f"decomposition.carry={str(carry).lower()}")
     d = cfg.decomposition
@@ -378,7 +378,7 @@ def test_alpha_carry_starts_each_gaussian_at_the_previous_frames_alpha(carry, ca
     ts = mapper.transients[1]
     assert ts is not prev and len(ts.field) == d.transient_per_frame
     pc = ts.field.means.detach() @ ts.world_to_camera[:3, :3].T + ts.world_to_camera[:3, 3]
-    assert torch.allclose(pc[:, 2], torch.full_like(pc[:, 2], PLANE_Z), atol=1e-3)  # Eq. 8
+    assert torch.allclose(pc[:, 2], torch.full_like(pc[:, 2], PLANE_Z), atol=1e-3)  # Eq. 9
     u = (pc[:, 0] / pc[:, 2] * camera.fx + camera.cx).round().long()
     v = (pc[:, 1] / pc[:, 2] * camera.fy + camera.cy).round().long()
     got = ts.field.opacities().detach()

@@ -18,7 +18,7 @@ LENS_COLUMN = "lens_fraction"  # share of pixels called lens artefact; only with
 # the mapper's statistics per frame, last (after the lens column when there is one): static
 # Gaussians densified from the frame and removed while mapping it (pruning, and with lens
 # evidence the first-sight clean-up), so n_static = previous n_static + added − pruned;
-# transient slots recycled while fitting it; Eq. 7's loss at the last step. Empty where
+# transient slots recycled while fitting it; Eq. 7–8's loss at the last step. Empty where
 # nothing was fitted
 MAP_COLUMNS = ("map_added", "map_pruned", "map_recycled", "map_loss")
 

@@ -53,7 +53,7 @@ class FrameLog:
     map_added: int | None = None  # static Gaussians densified from the frame
     map_pruned: int | None = None  # static Gaussians removed: pruning, lens clean-up
     map_recycled: int | None = None  # transient slots recycled while fitting it
-    map_loss: float | None = None  # Eq. 7 at the last mapping step (NaN: no step ran)
+    map_loss: float | None = None  # Eq. 7–8 at the last mapping step (NaN: no step ran)
 
 
 def log_state(lg: FrameLog) -> dict:

@@ -15,9 +15,9 @@ class LensEvidenceSettings(Section):
     enabled: bool = Field(
         False,
         description="Compute the evidence and use it in Eq. 1 (tracking weight max(m, α^t)), "
-        "Eq. 7 (static terms weighted by 1 − m, sparsity by 1 − m), Eq. 8 (transients seeded on "
+        "Eq. 7–8 (static terms weighted by 1 − m, sparsity by 1 − m), Eq. 9 (transients seeded on "
         "m), safe mapping (no static densification where untrusted) and the retroactive "
-        "clean-up. Off: the paper's Eq. 6–9 exactly.",
+        "clean-up. Off: the paper's Eq. 6–10 exactly.",
     )
     gaps_frames: list[int] = Field(
         [2, 4, 8, 16], min_length=1,
@@ -119,7 +119,7 @@ class LensEvidenceSettings(Section):
     )
     transient_seed_share: float = Field(
         0.5, ge=0.0, le=1.0,
-        description="Eq. 8 with evidence: at most this share of N_t is drawn on pixels called "
+        description="Eq. 9 with evidence: at most this share of N_t is drawn on pixels called "
         "lens (opacity from m_t); the rest as the paper samples.",
     )
 

@@ -1,4 +1,4 @@
-"""Mapping (Eq. 5–9): the static field, and each mapped frame's transient set.
+"""Mapping (Eq. 5–10): the static field, and each mapped frame's transient set.
 
 Frames arrive with a pose and the gate's verdict; the static field is only ever changed on
 gated frames (safe mapping). Each mapped frame first gets new static Gaussians where the static
@@ -6,8 +6,8 @@ render at its pose does not explain it (the static strategy, splat/strategy.py),
 transient set (slam/transient.py); then `iterations` Adam steps alternate between the current
 frame and keyframes of the mapping window (drawn with the run's seeded generator). A step renders
 the static field and the target frame's transient set composited (Eq. 6), takes the loss of
-Eq. 7 (slam/mapping_loss.py), steps both fields' optimisers, and lets the transient strategy
-recycle (Eq. 9); after the frame the static strategy prunes when due. On a gate-closed frame
+Eq. 7–8 (slam/mapping_loss.py), steps both fields' optimisers, and lets the transient strategy
+recycle (Eq. 10); after the frame the static strategy prunes when due. On a gate-closed frame
 only its transient set is fitted over the frozen static render (the paper's transient-only
 fitting), so the tracker still gets a transient mask for the next frame (Eq. 1). With
 decomposition disabled the mapper is the single-field baseline (colour and depth L1 only).
@@ -97,7 +97,7 @@ class StaticMapper:
         self.camera = camera
         self.device = device
         self.rng = rng
-        # when the static field grows and is thinned; when the transient sets recycle (Eq. 9)
+        # when the static field grows and is thinned; when the transient sets recycle (Eq. 10)
         self.static_strategy = DensifyPruneStrategy(settings.densify, settings.prune,
                                                     settings.mapping.prune_every_frames)
         self.transient_strategy = TransientRecycling(settings.decomposition, settings.render)
@@ -171,7 +171,7 @@ class StaticMapper:
             del self.transients[pos]
 
     def _new_transient_set(self, view: MapView, gated: bool) -> TransientSet | None:
-        """Frame t's set, back-projected from the frame (Eq. 8). While the gate's verdict stays
+        """Frame t's set, back-projected from the frame (Eq. 9). While the gate's verdict stays
         the same, frame t−1's evidence is carried (camera-attached): as the initial opacities
         (carry_as = alpha) or as the set itself (carry_as = gaussians, carry_transient_set).
 
@@ -215,7 +215,7 @@ class StaticMapper:
 
     def map_frame(self, view: MapView, window: list[MapView]) -> MapStats:
         """Gate open: grow the static field from the frame, then `iterations` steps of
-        render → loss (Eq. 7) → step → strategy, then prune when the static strategy says so."""
+        render → loss (Eq. 7–8) → step → strategy, then prune when the static strategy says so."""
         added = self._grow(view)
         loss_val, recycled = float("nan"), 0
         for _ in range(self.settings.mapping.iterations):
@@ -272,7 +272,7 @@ class StaticMapper:
                       [target.world_to_camera, ts.world_to_camera], self.settings.render)
 
     def _step_transient(self, ts: TransientSet, view: MapView, pred_rgb: torch.Tensor) -> int:
-        """One optimiser step of a transient set, then its strategy (recycling, Eq. 9)."""
+        """One optimiser step of a transient set, then its strategy (recycling, Eq. 10)."""
         ts.field.step()
         ts.steps += 1
         return self.transient_strategy.after_step(ts, self.camera, view.rgb, view.depth,
@@ -338,7 +338,7 @@ class StaticMapper:
             out = RenderResult(rgb=composite(static.static_rgb, tr.rgb, tr.alpha),
                                depth=static.depth, alpha=static.alpha,
                                static_rgb=static.static_rgb, static=static.static, transient=tr)
-            # Eq. 7 as for a mapped frame; its depth and w_bg terms are constants here
+            # Eq. 7–8 as for a mapped frame; its depth and w_bg terms are constants here
             loss = mapping_loss(out, view, c.mapping, d)
             loss.backward()
             recycled += self._step_transient(ts, view, out.rgb)

@@ -1,4 +1,4 @@
-"""What one mapping step fits: a posed RGB-D observation (`MapView`) and the loss of Eq. 7.
+"""What one mapping step fits: a posed RGB-D observation (`MapView`) and the loss of Eq. 7–8.
 
 λ_rgb·L1(Î, I) + λ_d·L1(D̂^s, D) + w_tr·mean(α^t) + w_bg·mean(1 − α^s) over the pixels with valid
 depth: depth supervises the static field only, and nothing but the frames themselves is used
@@ -50,7 +50,7 @@ class MapView:
 
 def mapping_loss(out: RenderResult, view: MapView, mapping: MappingSettings,
                  decomposition: DecompositionSettings) -> torch.Tensor:
-    """Eq. 7 over pixels with valid depth: λ_rgb·L1(Î, I) + λ_d·L1(D̂^s, D), plus with a transient
+    """Eq. 7–8 over pixels with valid depth: λ_rgb·L1(Î, I) + λ_d·L1(D̂^s, D), plus with a transient
     render w_tr·mean(α^t) + w_bg·mean(1 − α^s).
 
     Pixels without depth (the far lumen past 100 mm, the scope's corners) are left out: the map

@@ -1,5 +1,5 @@
 """Settings of the online SLAM: tracking (Eq. 1–2), the gate (Eq. 3), keyframe memory and
-relocalization (Eq. 4), static mapping (Eq. 5, 7), the static–transient decomposition (Eq. 6–9)
+relocalization (Eq. 4), static mapping (Eq. 5, 7–8), the static–transient decomposition (Eq. 6–10)
 and checkpoints. Mounted in the root config (config/models.py) at `tracking`, `gate`, `memory`,
 `mapping`, `decomposition` and `checkpoint`; the paper's section-4 values are the defaults.
 """
@@ -134,7 +134,7 @@ class MemorySettings(Section):
 
 
 class MappingSettings(Section):
-    """Static mapping (Eq. 5, 7)."""
+    """Static mapping (Eq. 5, 7–8)."""
 
     iterations: int = Field(25, ge=0, le=10000, description="Mapping iterations per frame.")
     lambda_rgb: float = Field(1.0, ge=0.0, description="λ_rgb: weight of the L1 colour loss.")
@@ -156,17 +156,17 @@ class MappingSettings(Section):
 
 
 class DecompositionSettings(Section):
-    """Static–transient decomposition (Eq. 6–9)."""
+    """Static–transient decomposition (Eq. 6–10)."""
 
     enabled: bool = Field(True, description="Off = single static field (ablation).")
     transient_per_frame: int = Field(
-        1000, ge=1, le=1_000_000, description="N_t: transient Gaussians per frame (Eq. 8)."
+        1000, ge=1, le=1_000_000, description="N_t: transient Gaussians per frame (Eq. 9)."
     )
-    w_transient: float = Field(0.01, ge=0.0, description="w_tr: weight of mean(α^t) (Eq. 7).")
-    w_background: float = Field(0.01, ge=0.0, description="w_bg: weight of mean(1 − α^s) (Eq. 7).")
+    w_transient: float = Field(0.01, ge=0.0, description="w_tr: weight of mean(α^t) (Eq. 7–8).")
+    w_background: float = Field(0.01, ge=0.0, description="w_bg: weight of mean(1 − α^s) (Eq. 7–8).")
     initial_opacity: float = Field(
         0.05, gt=0.0, lt=1.0,
-        description="Opacity of a new transient Gaussian ('a small initial opacity', Eq. 8): it "
+        description="Opacity of a new transient Gaussian ('a small initial opacity', Eq. 9): it "
         "starts nearly invisible and grows only where the static field fails.",
     )
     scale_factor: float = Field(
@@ -176,7 +176,7 @@ class DecompositionSettings(Section):
     )
     activity_min_px: float = Field(
         0.5, ge=0.0,
-        description="τ_act (Eq. 9): a transient Gaussian whose total blending weight over its "
+        description="τ_act (Eq. 10): a transient Gaussian whose total blending weight over its "
         "frame (in pixels) is below this is inactive and gets recycled.",
     )
     recycle_every_iterations: int = Field(
@@ -190,12 +190,12 @@ class DecompositionSettings(Section):
     carry: bool = Field(
         True,
         description="Carry the previous frame's transient evidence into the new frame's set "
-        "(lens artefacts move with the camera; how: carry_as); off: every set starts from Eq. 8 "
+        "(lens artefacts move with the camera; how: carry_as); off: every set starts from Eq. 9 "
         "with the small initial opacity.",
     )
     carry_as: Literal["alpha", "gaussians"] = Field(
         "alpha",
-        description="alpha: the new set is drawn afresh from the frame (Eq. 8: its depth, its "
+        description="alpha: the new set is drawn afresh from the frame (Eq. 9: its depth, its "
         "colours), and each Gaussian's initial opacity is the previous frame's rendered α^t at "
         "its pixel, floored at initial_opacity: evidence carried in image space, as Eq. 1 "
         "carries it to the tracker. gaussians: the previous set itself moves with the camera "
@@ -208,7 +208,7 @@ class DecompositionSettings(Section):
         description="Read Eq. 6 as occlusion for the depth too: where the transient field covers "
         "a pixel, its observed depth is the artefact's, so the static depth term is weighted by "
         "(1 − α^t) (detached) and no static Gaussian is densified where the frame's carried α^t "
-        "≥ 0.5. Off: Eq. 7 as written (the depth term at every valid pixel).",
+        "≥ 0.5. Off: Eq. 7–8 as written (the depth term at every valid pixel).",
     )
     transient_only_iterations: int | None = Field(
         None, ge=0,

@@ -1,4 +1,4 @@
-"""The transient field (paper sec. 3.2, Eq. 8–9): one fixed-capacity Gaussian set per frame.
+"""The transient field (paper sec. 3.2, Eq. 9–10): one fixed-capacity Gaussian set per frame.
 
 Lens drops and debris are attached to the camera, so no other view can confirm them: a frame's
 transient set is rendered only in that frame's view, composited over the static render (Eq. 6),
@@ -6,9 +6,9 @@ and absorbs what the multi-view-consistent static field cannot explain there. Ea
 exactly N_t Gaussians for as long as its frame is mapped (the current frame and the keyframes of
 the mapping window); the slots of a frame that leaves the window are released.
 
-Initialisation (Eq. 8): N_t valid-depth pixels drawn with the run's generator are back-projected
+Initialisation (Eq. 9): N_t valid-depth pixels drawn with the run's generator are back-projected
 to world coordinates with the frame's colour and a small opacity, and sized so the set can cover
-the frame. Maintenance (Eq. 9): the activity a_i of a transient Gaussian is its total blending
+the frame. Maintenance (Eq. 10): the activity a_i of a transient Gaussian is its total blending
 weight over its frame in pixels (Σ_u w_i(u), exactly the gradient of the rendered colour sum with
 respect to its colour); slots with a_i < τ_act are recycled on a fixed schedule — some duplicate
 the most active Gaussians (a copy beside each), the rest are re-sampled at the pixels the
@@ -118,7 +118,7 @@ def init_transient_set(position: int, rgb: torch.Tensor, depth_mm: torch.Tensor,
                        settings: DecompositionSettings, rng: np.random.Generator,
                        prior_alpha: torch.Tensor | None = None,
                        lens: torch.Tensor | None = None) -> TransientSet:
-    """A frame's N_t transient Gaussians, back-projected from valid pixels drawn uniformly (Eq. 8).
+    """A frame's N_t transient Gaussians, back-projected from valid pixels drawn uniformly (Eq. 9).
 
     `prior_alpha` (H, W): the previous frame's rendered α^t (carry_as = alpha). Lens artefacts
     stay at their pixels, so each Gaussian starts at the opacity the previous frame's transient
@@ -163,7 +163,7 @@ def carry_transient_set(prev: TransientSet, position: int, world_to_camera: torc
     """Frame t's set warm-started from frame t−1's: lens artefacts are fixed to the camera, so
     the previous set's Gaussians keep their camera coordinates (mean, size, opacity, colour) and
     thus their pixels; Adam starts afresh. Slots whose artefact has gone lose their contribution
-    under w_tr and are recycled (Eq. 9) — the 'stale artifacts' the maintenance removes."""
+    under w_tr and are recycled (Eq. 10) — the 'stale artifacts' the maintenance removes."""
     w2c = world_to_camera.detach()
     # world point in t−1 → camera t−1 → the same camera point in t → world
     move = torch.linalg.inv(w2c) @ prev.world_to_camera
@@ -187,7 +187,7 @@ def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def activity(ts: TransientSet, camera: Camera, settings: RenderSettings) -> torch.Tensor:
-    """a_i (Eq. 9): each Gaussian's total blending weight over its frame, in pixels.
+    """a_i (Eq. 10): each Gaussian's total blending weight over its frame, in pixels.
 
     rgb = Σ_i w_i(u) c_i per pixel and channel, so ∂(Σ rgb)/∂c_i = 3 Σ_u w_i(u): one backward
     pass of the set's own render (N_t Gaussians: cheap) gives every Gaussian's contribution.
@@ -204,7 +204,7 @@ def activity(ts: TransientSet, camera: Camera, settings: RenderSettings) -> torc
 def recycle(ts: TransientSet, camera: Camera, rgb: torch.Tensor, depth_mm: torch.Tensor,
             valid: torch.Tensor, residual: torch.Tensor, settings: DecompositionSettings,
             render_settings: RenderSettings, rng: np.random.Generator) -> int:
-    """Replace the inactive Gaussians of a set in place (Eq. 9); returns how many.
+    """Replace the inactive Gaussians of a set in place (Eq. 10); returns how many.
 
     `residual`: (H, W) per-pixel error of the composite against the frame; re-sampled slots go
     where it is largest (drawn in proportion to it). Duplicates are copies of the most active
@@ -249,7 +249,7 @@ def composite_residual(pred_rgb: torch.Tensor, rgb: torch.Tensor,
 
 @dataclass(frozen=True)
 class TransientRecycling:
-    """The transient sets' strategy (Eq. 9), in the shape of gsplat's strategies: after each
+    """The transient sets' strategy (Eq. 10), in the shape of gsplat's strategies: after each
     optimisation step of a set, every `recycle_every_iterations`-th step of that set (its own
     count, `TransientSet.steps`) recycles its inactive slots in place (`recycle`: the set keeps
     N_t Gaussians, field.reset_gaussians zeroes the overwritten rows' Adam moments)."""

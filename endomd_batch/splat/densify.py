@@ -67,7 +67,7 @@ def pixel_gaussians(v: torch.Tensor, u: torch.Tensor, rgb: torch.Tensor, depth_m
                     normals_cam: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Gaussian parameters (world frame) at pixels (v, u), back-projected at their depth,
     T^{-1}(D(u) K^{-1} ū), with the pixels' colours, one-sigma sizes `scale_mm` (n,) and one
-    opacity. Shared by the static densification and the transient sets (Eq. 8). `normals_cam`:
+    opacity. Shared by the static densification and the transient sets (Eq. 9). `normals_cam`:
     (H, W, 3) camera-frame normals of the frame (render.depth_normals), stored rotated to the
     world frame when given."""
     dt = depth_mm.dtype if depth_mm.is_floating_point() else torch.float32

@@ -295,7 +295,7 @@ def reset_gaussians(field: GaussianField, index: torch.Tensor,
     """Overwrite the rows `index` of the named parameters; those rows' moments become zero.
 
     `values` may hold a subset of the parameters (e.g. only `logit_opacities`); used to recycle
-    Gaussian slots in place (transient maintenance, Eq. 9).
+    Gaussian slots in place (transient maintenance, Eq. 10).
     """
     index = torch.as_tensor(index, device=field.device, dtype=torch.long).reshape(-1)
     unknown = set(values) - set(field.params)

@@ -5,7 +5,7 @@ mapping loop calls at fixed points, and every edit made through splat/field.py's
 (add / remove / reset), the one place that keeps the parameters and their Adam moments aligned.
 The static map grows once per mapped frame, before its optimisation steps (new Gaussians where
 the render at the frame's pose does not explain it: splat/densify.py), and is pruned after every
-`prune_every_frames`-th mapped frame. The transient sets' strategy (recycling, Eq. 9) lives
+`prune_every_frames`-th mapped frame. The transient sets' strategy (recycling, Eq. 10) lives
 beside them in slam/transient.py.
 """
 
