@@ -88,6 +88,42 @@ def test_a_corrupt_checkpoint_is_reported_and_the_previous_one_used(store, refer
     _assert_same_outputs(reference, out)
 
 
+def _add_loop_field(path: Path) -> None:
+    """Rewrite a checkpoint as a version of the loop with one more state field would have."""
+    blob = torch.load(path, weights_only=True)
+    blob["state"]["loop"]["field_of_another_version"] = 1
+    torch.save(blob, path)
+
+
+def test_a_checkpoint_whose_state_does_not_fit_is_skipped_not_fatal(store, reference, tmp_path,
+                                                                    one_torch_thread):
+    out = tmp_path / "out"
+    _interrupted_run(store, out, stop_after=14)  # checkpoints at 8 and 12 kept
+    _add_loop_field(out / CHECKPOINT_DIR / "000012.pt")
+    seen: list[str] = []
+    res = run_slam_stage(store, out, load_config(None, OVERRIDES), report=seen.append)
+    assert res.resumed_from == 8
+    assert len(seen) == 1 and "000012.pt" in seen[0] and "does not fit" in seen[0]
+    _assert_same_outputs(reference, out)
+
+
+def test_a_finished_run_with_unfitting_checkpoints_starts_over_and_keeps_its_masks(
+        store, reference, tmp_path, one_torch_thread):
+    """The state is tried before any file is touched: a finished run whose checkpoints no
+    longer fit (all of them) reruns from the start instead of failing with its transient rows
+    moved aside."""
+    out = tmp_path / "out"
+    run_slam_stage(store, out, load_config(None, OVERRIDES))
+    for p in (out / CHECKPOINT_DIR).glob("*.pt"):
+        _add_loop_field(p)
+    (out / "static_gaussians.ply").unlink()
+    seen: list[str] = []
+    res = run_slam_stage(store, out, load_config(None, OVERRIDES), report=seen.append)
+    assert res.resumed_from is None
+    assert len(seen) == 2 and all("does not fit" in s for s in seen)
+    _assert_same_outputs(reference, out)
+
+
 def test_a_checkpoint_of_another_configuration_is_not_resumed(store, tmp_path, one_torch_thread):
     out = tmp_path / "out"
     _interrupted_run(store, out, stop_after=6)

@@ -71,8 +71,11 @@ class CheckpointStore:
             old.unlink(missing_ok=True)
         return path
 
-    def load_latest(self, report: Callable[[str], None]) -> Loaded | None:
-        """The newest checkpoint that loads and matches these inputs; reports each one skipped."""
+    def load_latest(self, report: Callable[[str], None],
+                    fits: Callable[[Loaded], str | None] | None = None) -> Loaded | None:
+        """The newest checkpoint that loads and matches these inputs; reports each one skipped.
+        `fits(loaded)`: why its state cannot be restored (e.g. it was written by a version of the
+        loop with other state fields), or None — such a checkpoint is skipped like the others."""
         for path in self.paths():
             try:
                 blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -99,7 +102,13 @@ class CheckpointStore:
                        f"with {self.header['backend']} (the result would differ); not resuming "
                        "from it")
                 continue
-            return Loaded(int(header["n_processed"]), state, path)
+            loaded = Loaded(int(header["n_processed"]), state, path)
+            why = None if fits is None else fits(loaded)
+            if why is not None:
+                report(f"{path}: checkpoint state does not fit this run ({why}); trying an "
+                       "older one")
+                continue
+            return loaded
         return None
 
     def clear(self) -> None:

@@ -80,13 +80,28 @@ def _write_run_info(out_dir: Path, seconds: float, system: SlamSystem, n_frames:
     }, indent=1) + "\n")
 
 
+def _restore_problem(system: SlamSystem, store: FrameStore, loaded: Loaded) -> str | None:
+    """Why `loaded` cannot be restored into a fresh system like `system`, or None."""
+    scratch = SlamSystem(system.cfg, store.K, store.width, store.height, system.matcher,
+                         device=system.device)
+    try:
+        scratch.load_state_dict(loaded.state, store.frame)
+    except (KeyError, ValueError, TypeError, IndexError, AttributeError, RuntimeError) as exc:
+        detail = str(exc).splitlines()[0] if str(exc) else "no detail"
+        return f"{type(exc).__name__}: {detail}"[:300]
+    return None
+
+
 def _resume(system: SlamSystem, store: FrameStore, ckpts: CheckpointStore, out_dir: Path,
             cfg: EndoMDConfig, resume: bool, transient_intact: bool,
             note: Callable[[str], None]) -> tuple[Loaded | None, TransientWriter | None]:
     """Load the newest usable checkpoint into `system` (with its transient rows), or clear the
     checkpoints for a fresh start; returns what was loaded and the transient writer (None when
     the run exports no masks)."""
-    loaded = ckpts.load_latest(note) if resume else None
+    # every candidate is restored into a scratch system first: a state this version cannot
+    # restore (a loop-state field added or removed since) is skipped before any file is moved
+    loaded = ckpts.load_latest(note, fits=lambda c: _restore_problem(system, store, c)) \
+        if resume else None
     writer = None
     if loaded is not None and cfg.decomposition.exports_masks:
         writer = open_transient(out_dir, store, loaded.n_processed, transient_intact)
