@@ -186,3 +186,22 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     assert _jobs(root)["ingest"]["note"] is None
     assert _jobs(root)["slam"]["outcome"] == "unchanged"  # the same frames: nothing downstream
     assert_same_outputs(tmp_path / "ref", seq)
+
+
+@pytest.mark.slow
+def test_verify_accepts_an_export_that_wrote_nothing_because_the_mesh_is_off(tmp_path):
+    """export.mesh: false finishes the export job without files: nothing to record, so
+    `status --verify` has nothing to report (it said 'no output records' and exited 1)."""
+    make_dataset(tmp_path / "data", 1, frames=6)
+    manifest = write_cohort(tmp_path, tmp_path / "data", ["tiny_000"], out="out",
+                            extra={"overrides": {"export.mesh": False}})
+    res = _process(manifest)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert not (tmp_path / "out" / "tiny_000" / "mesh.ply").exists()
+    ok = _status(tmp_path / "out", "--verify")
+    assert ok.returncode == 0 and "0 problems" in ok.stdout, ok.stdout + ok.stderr
+    # the other stages' files are still checked
+    (tmp_path / "out" / "tiny_000" / "trajectory.txt").write_text("0 0 0 0 0 0 0 1\n")
+    bad = _status(tmp_path / "out", "--verify")
+    assert bad.returncode == 1 and "trajectory.txt" in bad.stderr
+    assert "no output records" not in bad.stderr

@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from endomd_batch.batch.ledger import FINISHED, Ledger, open_existing
-from endomd_batch.job.records import verify_cohort
+from endomd_batch.job.records import stage_writes_files, verify_cohort
 
 _STYLE = {"done": "green", "skipped": "cyan", "running": "yellow", "pending": "white",
           "failed": "bold red"}
@@ -66,9 +66,12 @@ def _verify(output_root: Path) -> None:
     """One line per damaged (or unverifiable) file on stderr, a count on stdout."""
     with open_existing(output_root) as ledger:
         jobs = _finished(ledger)
+        configs = {(r.seq_id, r.stage): json.loads(r.spec).get("config")
+                   for r in ledger.jobs() if r.state in FINISHED}
         n_open = sum(r.state not in FINISHED for r in ledger.jobs())
     t0 = time.perf_counter()
-    checked, problems = verify_cohort(jobs)
+    checked, problems = verify_cohort(
+        jobs, writes_files=lambda seq, stage: stage_writes_files(stage, configs[(seq, stage)]))
     for p in problems:
         print(f"error: {p.line()}", file=sys.stderr)
     unfinished = f"; {n_open} jobs not finished, not checked" if n_open else ""

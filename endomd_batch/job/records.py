@@ -10,7 +10,7 @@ stage and are not recorded.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,15 +99,29 @@ class FileProblem:
         return f"{self.path}: {self.problem} ({self.seq_id}/{self.stage} output)"
 
 
+def stage_writes_files(stage: str, config: dict | None) -> bool:
+    """Whether a finished job of `stage` run with `config` (a resolved config, model_dump in
+    json mode) leaves files to record: every stage with files in the contract, except an export
+    with the mesh disabled (it writes nothing and removes an earlier mesh)."""
+    if not STAGE_FILES[stage]:
+        return False
+    if stage == "export" and config is not None:
+        return bool(config.get("export", {}).get("mesh", True))
+    return True
+
+
 def verify_cohort(jobs: Iterable[tuple[str, str, Path, tuple[OutputRecord, ...]]],
+                  writes_files: Callable[[str, str], bool] | None = None,
                   ) -> tuple[int, list[FileProblem]]:
     """Check finished jobs' files: (files checked, problems). `jobs`: (sequence, stage, its
-    output folder, the ledger's records). A stage that writes files but has no records (finished
+    output folder, the ledger's records). A job that writes files (`writes_files(sequence,
+    stage)`; by default every stage with files in the contract) but has no records (finished
     under a ledger from before output records) is a problem too: it cannot be verified."""
     checked, problems = 0, []
     for seq_id, stage, out_dir, records in jobs:
         if not records:
-            if STAGE_FILES[stage]:
+            if (writes_files(seq_id, stage) if writes_files is not None
+                    else bool(STAGE_FILES[stage])):
                 problems.append(FileProblem(seq_id, stage, Path(out_dir),
                                             "no output records in the ledger (finished before "
                                             "they were kept; rerun process to record them)"))
