@@ -24,10 +24,10 @@ import h5py
 import numpy as np
 
 from endomd_batch.atomic import atomic_path
-from endomd_batch.config.models import IngestSettings
 from endomd_batch.data import c3vd
 from endomd_batch.data.framestore import SCHEMA_VERSION, FrameStoreWriter
 from endomd_batch.data.omni import OmniIntrinsics, read_intrinsics
+from endomd_batch.data.settings import IngestSettings
 from endomd_batch.data.summary import find_summary_sheet, read_summary_sheet
 from endomd_batch.data.undistort import (
     RemapTables,

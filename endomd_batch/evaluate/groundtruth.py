@@ -102,10 +102,7 @@ def remap_tables_for_store(store) -> RemapTables | None:
     w, h = int(size[0]), int(size[1])
     if (intr.width, intr.height) != (w, h):
         intr = intr.scaled(w, h)
-    K = store.K
-    pin = Camera(store.width, store.height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
-                  float(K[1, 2]))
-    return build_remap(intr, pin, None)
+    return build_remap(intr, Camera.from_K(store.K, store.width, store.height), None)
 
 
 def load_groundtruth(gt_dir: Path, store) -> GroundTruth:

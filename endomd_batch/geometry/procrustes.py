@@ -8,7 +8,8 @@ import numpy as np
 
 from endomd_batch.geometry.se3 import from_rt
 
-# Fewest 3-D pairs a pose is solved from: a rigid motion has six degrees of freedom, and three
+# Fewest 3-D pairs a pose is solved from (by Procrustes, or by point-to-plane ICP, where each pair
+# constrains one degree of freedom): a rigid motion has six degrees of freedom, and three
 # pairs (the closed form's minimum) leave a solve whose robust reweighting cannot reject one.
 MIN_PAIRS_FOR_POSE = 6
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from endomd_batch.config.models import GateSettings
+from endomd_batch.slam.settings import GateSettings
 
 
 def gate(rho: float, n_valid: int, settings: GateSettings) -> bool:

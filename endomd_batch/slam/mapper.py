@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 import torch
 
-from endomd_batch.config.models import DecompositionSettings, MappingSettings
 from endomd_batch.geometry.pinhole import project
 from endomd_batch.slam.mapping_loss import MapView, mapping_loss
+from endomd_batch.slam.settings import DecompositionSettings, MappingSettings
 from endomd_batch.slam.transient import (
     TransientRecycling,
     TransientSet,

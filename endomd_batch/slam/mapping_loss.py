@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from endomd_batch.config.models import DecompositionSettings, MappingSettings
+from endomd_batch.slam.settings import DecompositionSettings, MappingSettings
 from endomd_batch.splat.render import RenderResult, composite
 
 

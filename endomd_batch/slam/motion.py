@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from endomd_batch.config.models import MemorySettings
 from endomd_batch.geometry.se3 import exp_so3, from_rt, inv, log_so3
+from endomd_batch.slam.settings import MemorySettings
 
 
 def mean_velocity(poses: list[np.ndarray]) -> np.ndarray:

@@ -16,15 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from endomd_batch.config.models import EndoMDConfig
 from endomd_batch.geometry.icp import icp_point_to_plane
+from endomd_batch.geometry.procrustes import MIN_PAIRS_FOR_POSE
 from endomd_batch.geometry.se3 import inv
 from endomd_batch.slam.mapper import StaticMapper
+from endomd_batch.slam.settings import MemorySettings, TrackingSettings
 from endomd_batch.slam.tracker import DepthView, TrackResult
-
-# Point-to-plane ICP constrains one of the pose's six degrees of freedom per pair: fewer pairs
-# leave the alignment to a map view underdetermined.
-MIN_ICP_PAIRS = 6
 
 
 @dataclass(frozen=True)
@@ -42,20 +39,20 @@ class Relocalization:
 
 
 def track_map_view(mapper: StaticMapper, pose: np.ndarray, dv: DepthView, K: np.ndarray,
-                   cfg: EndoMDConfig) -> Candidate:
+                   mem: MemorySettings, trk: TrackingSettings, step_px: int) -> Candidate:
     """Render the static map at `pose` and align the frame's depth to the rendered depth
-    (point-to-plane ICP). ρ = ICP inliers / max(overlap, pairs), as for matches."""
+    (point-to-plane ICP, sampling every `step_px` pixels as the matcher's grid does).
+    ρ = ICP inliers / max(overlap, pairs), as for matches."""
     w2c = torch.from_numpy(inv(pose)).to(mapper.device, torch.float32)
     out = mapper.render(w2c)
     depth = out.depth.cpu().numpy().astype(np.float32)
-    valid = (out.alpha.cpu().numpy() > cfg.memory.render_min_alpha) & (depth > 0)
-    mem, trk = cfg.memory, cfg.tracking
+    valid = (out.alpha.cpu().numpy() > mem.render_min_alpha) & (depth > 0)
     r = icp_point_to_plane(dv.depth, dv.valid, depth, valid, K, np.eye(4),
-                           iterations=mem.icp_iterations, step_px=cfg.matching.grid_step_px,
+                           iterations=mem.icp_iterations, step_px=step_px,
                            max_dist_mm=mem.icp_max_distance_mm, inlier_mm=trk.inlier_mm)
     rho = r.n_inliers / max(r.n_overlap, r.n_pairs, 1)
     res = TrackResult(r.T, rho, r.n_pairs, r.n_inliers, r.n_overlap, r.rmse_mm,
-                      solved=r.n_pairs >= MIN_ICP_PAIRS)
+                      solved=r.n_pairs >= MIN_PAIRS_FOR_POSE)
     return Candidate(pose @ r.T, res)
 
 

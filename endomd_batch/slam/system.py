@@ -164,11 +164,10 @@ class SlamSystem:
             # their frame-to-frame motion (see _reanchor)
             anchor = s.poses[chain[0][0]]
             return Outcome(anchor @ chain[-1][1], FramePath.REANCHORED, step, True, chain)
-        judged = rejected if rejected is not None else \
-            None if reloc.best is None else reloc.best.result
+        judged = rejected if rejected is not None else (reloc.best and reloc.best.result)
         return Outcome(self._prior_pose(), FramePath.LOST, judged, False, chain)
 
-    # -- the one place that changes the loop's state ------------------------------------------
+    # -- the one place that commits a frame's outcome -----------------------------------------
     def _commit(self, f: Frame, img: MatchImage, o: Outcome) -> bool:
         """Apply an outcome: trajectory, chain, mode and keyframes. Returns whether the frame
         became a keyframe."""
@@ -279,7 +278,8 @@ class SlamSystem:
             base = (s.lost_since if s.lost_since is not None else len(s.poses)) - 1
             path = map_search_path(s.poses[base], len(s.poses) - base, s.velocity,
                                    self.cfg.memory)
-            best = best_map_view([track_map_view(self.mapper, p, dv, self.K, self.cfg)
+            mem, trk, step = self.cfg.memory, self.cfg.tracking, self.cfg.matching.grid_step_px
+            best = best_map_view([track_map_view(self.mapper, p, dv, self.K, mem, trk, step)
                                   for p in path])
             if best is not None:
                 cands.append(best)

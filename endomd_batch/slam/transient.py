@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from endomd_batch.config.models import DecompositionSettings
 from endomd_batch.errors import InputError
 from endomd_batch.geometry.se3 import quat_wxyz_from_matrix
+from endomd_batch.slam.settings import DecompositionSettings
 from endomd_batch.splat import Camera, GaussianField
 from endomd_batch.splat.densify import pixel_gaussians
 from endomd_batch.splat.field import reset_gaussians

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from endomd_batch.errors import InputError
+from endomd_batch.geometry.pinhole import project_inverse_depth
 from endomd_batch.splat.camera import Camera
 from endomd_batch.splat.settings import RenderSettings
 
@@ -130,7 +131,7 @@ def _perspective(p: torch.Tensor, camera: Camera
     inv_z = 1.0 / z
     tx = (x * inv_z).clamp(-lim_xn, lim_xp)
     ty = (y * inv_z).clamp(-lim_yn, lim_yp)
-    means2d = torch.stack([fx * x * inv_z + camera.cx, fy * y * inv_z + camera.cy], dim=-1)
+    means2d = torch.stack(project_inverse_depth(x, y, inv_z, fx, fy, camera.cx, camera.cy), dim=-1)
 
     # J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]]  (tx, ty already divided by z)
     zeros = torch.zeros_like(z)

@@ -2,7 +2,7 @@
 
 Two fields (static, transient) are rendered separately and composited as the paper's Eq. 6:
     I = I^t + (1 - alpha^t) * I^s,
-with the static field's depth and alpha reported separately for the mapping loss (Eq. 9).
+with the static field's depth and alpha reported separately for the mapping loss (Eq. 7–8).
 """
 
 from __future__ import annotations
