@@ -12,8 +12,8 @@ def resolve_device(name: str, *, fall_back_to_cpu: bool = False) -> torch.device
 
     `auto` is CUDA when torch sees a GPU, else the CPU. A named CUDA device on a machine
     without one is an error — a run asked for a GPU should not silently take hours on the CPU —
-    unless `fall_back_to_cpu` (reading outputs back, e.g. to evaluate or export them, gives the
-    same result on either device).
+    unless `fall_back_to_cpu` (reading outputs back, e.g. to evaluate or export them, works on
+    either device; the figures differ only by the rasterizers' float rounding).
     """
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -18,8 +18,8 @@ from endomd_batch.paths import writable_file
 
 
 def export_device(config_device: str) -> str:
-    """The run's device when this machine has it, else the CPU (reading a run's outputs back
-    gives the same mesh on either)."""
+    """The run's device when this machine has it, else the CPU (a mesh fused on the CPU from a
+    GPU run's outputs differs from the GPU's only by the rasterizers' float rounding)."""
     return str(resolve_device(config_device, fall_back_to_cpu=True))
 
 
