@@ -378,26 +378,45 @@ void tile_backward(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K, con
   tile_backward_body<T, TS>(tl, buf, K, go, rows, W, amax, tmin);
 }
 
+// The per-Gaussian inputs of a render and its tile binning (pairs sorted by tile, then depth).
+struct Binned {
+  const at::Tensor &means2d, &conics, &logo, &colors, &depths, &level, &extent, &tile_off,
+      &pair_gauss;
+  int64_t W, H, ts;
+};
+
+// For every tile with Gaussians, in parallel: gather them in depth order and call
+// body(tile, gathered, first pair, count). Shared by the forward and the backward pass.
+template <typename T, int TS, typename Body>
+void for_each_tile(const Binned& b, const Body& body) {
+  const int64_t n_tx = (b.W + b.ts - 1) / b.ts, n_ty = (b.H + b.ts - 1) / b.ts;
+  const T *m2 = b.means2d.data_ptr<T>(), *con = b.conics.data_ptr<T>();
+  const T *lo = b.logo.data_ptr<T>(), *col = b.colors.data_ptr<T>();
+  const T *z = b.depths.data_ptr<T>(), *lev = b.level.data_ptr<T>();
+  const T* ext = b.extent.data_ptr<T>();
+  const int64_t* to = b.tile_off.data_ptr<int64_t>();
+  const int64_t* pg = b.pair_gauss.data_ptr<int64_t>();
+  parallel_items(n_tx * n_ty, [&](int64_t t) {
+    const int64_t s = to[t], e = to[t + 1];
+    if (s == e) return;
+    Tile<T, TS> tl(t, n_tx, b.ts, b.W, b.H);
+    std::vector<GaussRec<T>> buf;
+    gather_tile(s, e, pg, m2, con, lo, lev, col, z, ext, tl.y0, tl.rows, buf);
+    body(tl, buf.data(), s, e - s);
+  });
+}
+
 template <typename T, int TS>
 void forward_tiles(const at::Tensor& means2d, const at::Tensor& conics, const at::Tensor& logo,
                    const at::Tensor& colors, const at::Tensor& depths, const at::Tensor& level,
                    const at::Tensor& extent, const at::Tensor& tile_off,
                    const at::Tensor& pair_gauss, int64_t W, int64_t H, int64_t ts, T amax, T tmin,
                    at::Tensor& out) {
-  const int64_t n_tx = (W + ts - 1) / ts, n_ty = (H + ts - 1) / ts;
+  const Binned b{means2d, conics, logo, colors, depths, level, extent, tile_off, pair_gauss,
+                 W, H, ts};
   T* o = out.data_ptr<T>();
-  const T *m2 = means2d.data_ptr<T>(), *con = conics.data_ptr<T>(), *lo = logo.data_ptr<T>();
-  const T *col = colors.data_ptr<T>(), *z = depths.data_ptr<T>(), *lev = level.data_ptr<T>();
-  const T* ext = extent.data_ptr<T>();
-  const int64_t* to = tile_off.data_ptr<int64_t>();
-  const int64_t* pg = pair_gauss.data_ptr<int64_t>();
-  parallel_items(n_tx * n_ty, [&](int64_t t) {
-    const int64_t s = to[t], e = to[t + 1];
-    if (s == e) return;
-    Tile<T, TS> tl(t, n_tx, ts, W, H);
-    std::vector<GaussRec<T>> buf;
-    gather_tile(s, e, pg, m2, con, lo, lev, col, z, ext, tl.y0, tl.rows, buf);
-    tile_forward<T, TS>(tl, buf.data(), e - s, o, W, amax, tmin);
+  for_each_tile<T, TS>(b, [&](const Tile<T, TS>& tl, const GaussRec<T>* g, int64_t, int64_t k) {
+    tile_forward<T, TS>(tl, g, k, o, W, amax, tmin);
   });
 }
 
@@ -423,20 +442,13 @@ void backward_tiles(const at::Tensor& grad_out, const at::Tensor& means2d,
                     const at::Tensor& depths, const at::Tensor& level, const at::Tensor& extent,
                     const at::Tensor& tile_off, const at::Tensor& pair_gauss, int64_t W,
                     int64_t H, int64_t ts, T amax, T tmin, at::Tensor& rows) {
-  const int64_t n_tx = (W + ts - 1) / ts, n_ty = (H + ts - 1) / ts;
-  const T *m2 = means2d.data_ptr<T>(), *con = conics.data_ptr<T>(), *lo = logo.data_ptr<T>();
-  const T *col = colors.data_ptr<T>(), *z = depths.data_ptr<T>(), *lev = level.data_ptr<T>();
-  const T *ext = extent.data_ptr<T>(), *go = grad_out.data_ptr<T>();
-  const int64_t* to = tile_off.data_ptr<int64_t>();
-  const int64_t* pg = pair_gauss.data_ptr<int64_t>();
+  const Binned b{means2d, conics, logo, colors, depths, level, extent, tile_off, pair_gauss,
+                 W, H, ts};
+  const T* go = grad_out.data_ptr<T>();
   T* rw = rows.data_ptr<T>();
-  parallel_items(n_tx * n_ty, [&](int64_t t) {
-    const int64_t s = to[t], e = to[t + 1];
-    if (s == e) return;
-    Tile<T, TS> tl(t, n_tx, ts, W, H);
-    std::vector<GaussRec<T>> buf;
-    gather_tile(s, e, pg, m2, con, lo, lev, col, z, ext, tl.y0, tl.rows, buf);
-    tile_backward<T, TS>(tl, buf.data(), e - s, go, rw + s * kR, W, amax, tmin);
+  for_each_tile<T, TS>(b, [&](const Tile<T, TS>& tl, const GaussRec<T>* g, int64_t s,
+                              int64_t k) {
+    tile_backward<T, TS>(tl, g, k, go, rw + s * kR, W, amax, tmin);
   });
 }
 
