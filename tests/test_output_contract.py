@@ -54,3 +54,25 @@ def test_export_with_the_mesh_disabled_leaves_no_stale_mesh_on_record(tmp_path):
     assert res.state == "done", res.note
     assert res.outputs == [] and not outs.mesh.exists()
     assert "removed the mesh.ply of an earlier export" in res.note
+
+
+def test_export_over_a_cohort_root_reports_each_damaged_folder_and_goes_on(tmp_path):
+    """A folder whose config.yaml is gone and one whose frame store is gone: each gets its own
+    error line (before, the first stopped the command and the second was never looked at)."""
+    import subprocess
+    import sys
+
+    from endomd_batch.config import config_to_yaml
+
+    root = tmp_path / "out"
+    for name in ("a", "b"):
+        (root / name).mkdir(parents=True)
+        SequenceOutputs(root / name).trajectory.write_text("")
+    SequenceOutputs(root / "b").config.write_text(config_to_yaml(load_config(None)))
+    r = subprocess.run([sys.executable, "-m", "endomd_batch", "export", str(root)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert "Traceback" not in r.stderr and len(lines) == 2, lines
+    assert lines[0].startswith("error: a: ") and "config.yaml" in lines[0]
+    assert lines[1].startswith("error: b: ") and "frames.h5: frame store not found" in lines[1]

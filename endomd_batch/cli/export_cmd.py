@@ -10,7 +10,7 @@ from rich.console import Console
 
 from endomd_batch.config import load_config
 from endomd_batch.device import resolve_device
-from endomd_batch.errors import InputError
+from endomd_batch.errors import EndoMDError, InputError
 from endomd_batch.job.spec import JobSpec
 from endomd_batch.job.stages import execute
 from endomd_batch.outputs_contract import TRAJECTORY_NAME, SequenceOutputs, sequence_output_dirs
@@ -45,7 +45,12 @@ def export(
     for out in dirs:  # before any work: every mesh can be written
         writable_file(SequenceOutputs(out).mesh, "mesh")
     for out in dirs:
-        cfg = load_config(SequenceOutputs(out).config, list(set_))
+        try:  # one folder's unreadable config fails that folder; the others are still exported
+            cfg = load_config(SequenceOutputs(out).config, list(set_))
+        except EndoMDError as exc:
+            failed += 1
+            print(f"error: {out.name}: {exc}", file=sys.stderr)
+            continue
         spec = JobSpec(out.name, "export", "", str(out), None, None,
                        cfg.model_dump(mode="json"), force=True)
         res = execute(spec, export_device(cfg.device))
