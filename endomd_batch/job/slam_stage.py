@@ -80,28 +80,36 @@ def _write_run_info(out_dir: Path, seconds: float, system: SlamSystem, n_frames:
     }, indent=1) + "\n")
 
 
-def _restore_problem(system: SlamSystem, store: FrameStore, loaded: Loaded) -> str | None:
-    """Why `loaded` cannot be restored into a fresh system like `system`, or None."""
-    scratch = SlamSystem(system.cfg, store.K, store.width, store.height, system.matcher,
-                         device=system.device)
+def _restored(fresh: SlamSystem, store: FrameStore, loaded: Loaded) -> SlamSystem | str:
+    """A new system like `fresh` holding `loaded`'s state, or why that state cannot be restored
+    (e.g. a loop-state field added or removed since it was written)."""
+    system = SlamSystem(fresh.cfg, store.K, store.width, store.height, fresh.matcher,
+                        device=fresh.device)
     try:
-        scratch.load_state_dict(loaded.state, store.frame)
+        system.load_state_dict(loaded.state, store.frame)
     except (KeyError, ValueError, TypeError, IndexError, AttributeError, RuntimeError) as exc:
         detail = str(exc).splitlines()[0] if str(exc) else "no detail"
         return f"{type(exc).__name__}: {detail}"[:300]
-    return None
+    return system
 
 
-def _resume(system: SlamSystem, store: FrameStore, ckpts: CheckpointStore, out_dir: Path,
-            cfg: EndoMDConfig, resume: bool, transient_intact: bool,
-            note: Callable[[str], None]) -> tuple[Loaded | None, TransientWriter | None]:
-    """Load the newest usable checkpoint into `system` (with its transient rows), or clear the
-    checkpoints for a fresh start; returns what was loaded and the transient writer (None when
-    the run exports no masks)."""
-    # every candidate is restored into a scratch system first: a state this version cannot
-    # restore (a loop-state field added or removed since) is skipped before any file is moved
-    loaded = ckpts.load_latest(note, fits=lambda c: _restore_problem(system, store, c)) \
-        if resume else None
+def _resume(fresh: SlamSystem, store: FrameStore, ckpts: CheckpointStore, out_dir: Path,
+            cfg: EndoMDConfig, resume: bool, transient_intact: bool, note: Callable[[str], None]
+            ) -> tuple[SlamSystem, Loaded | None, TransientWriter | None]:
+    """The system to run: restored from the newest usable checkpoint (with its transient rows),
+    or `fresh` with the checkpoints cleared; what was loaded; the transient writer (None when
+    the run exports no masks). A candidate is restored before any file is moved, so a state
+    this version cannot restore is skipped like a truncated checkpoint."""
+    restored: list[SlamSystem] = []
+
+    def fits(candidate: Loaded) -> str | None:
+        r = _restored(fresh, store, candidate)
+        if isinstance(r, str):
+            return r
+        restored.append(r)
+        return None
+
+    loaded = ckpts.load_latest(note, fits=fits) if resume else None
     writer = None
     if loaded is not None and cfg.decomposition.exports_masks:
         writer = open_transient(out_dir, store, loaded.n_processed, transient_intact)
@@ -109,9 +117,8 @@ def _resume(system: SlamSystem, store: FrameStore, ckpts: CheckpointStore, out_d
             note(f"{loaded.path}: not resuming from it: the transient rows before it are "
                  "gone (merged into transient_renders.h5, which is missing or damaged)")
             loaded = None
-    if loaded is not None:
-        system.load_state_dict(loaded.state, store.frame)
-    else:
+    system = restored[-1] if loaded is not None else fresh
+    if loaded is None:
         ckpts.clear()
     if cfg.decomposition.exports_masks:
         if writer is None:
@@ -119,7 +126,7 @@ def _resume(system: SlamSystem, store: FrameStore, ckpts: CheckpointStore, out_d
         system.on_transient = writer
     else:
         remove_transient_outputs(out_dir)
-    return loaded, writer
+    return system, loaded, writer
 
 
 def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
@@ -154,8 +161,8 @@ def run_slam_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
             ckpts = CheckpointStore(out_dir, sh, result_config_hash(cfg),
                                     resolve_backend(cfg.render, system.device),
                                     cfg.checkpoint.keep)
-            loaded, writer = _resume(system, store, ckpts, out_dir, cfg, resume,
-                                     transient_intact, note)
+            system, loaded, writer = _resume(system, store, ckpts, out_dir, cfg, resume,
+                                             transient_intact, note)
             n = len(store)
             every = cfg.checkpoint.every_frames
             for pos in range(0 if loaded is None else loaded.n_processed, n):
