@@ -64,15 +64,10 @@ def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     return v, u
 
 
-def intrinsics_of(K: Any) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) of a 3×3 intrinsic matrix (array or tensor), as floats."""
-    return float(K[0][0]), float(K[1][1]), float(K[0][2]), float(K[1][2])
-
-
 def intrinsics_entries(K: np.ndarray) -> tuple[Any, Any, Any, Any]:
     """(fx, fy, cx, cy) of a numpy 3×3 K as K's own scalars (np.float64 for a float64 K).
 
-    Not `intrinsics_of`: numpy lets a Python float adapt to a float32 operand (the result stays
+    Not Python floats: numpy lets a Python float adapt to a float32 operand (the result stays
     float32) while an np.float64 scalar promotes it to float64, so callers that mix float32
     pixel coordinates (the matcher's) with a float64 K keep computing in float64 this way."""
     return K[0, 0], K[1, 1], K[0, 2], K[1, 2]
