@@ -66,7 +66,7 @@ def _run(ev: LensEvidence, n: int, step_mm: float, blob=lambda t: True, gain=lam
     for t in range(start, start + n):
         x = t * step_mm
         f = ev.frame(t, _frame(x, blob(t), gain(t)), depth, valid, _pose(x))
-        maps = ev.update(f, reliable=True)
+        maps = ev.update(t, f)
     return maps
 
 
@@ -114,10 +114,8 @@ def test_evidence_decays_after_the_blob_is_washed_off():
     maps = _run(ev, 17, 0.5)
     assert maps.lens[_disk(-3)].mean() > 0.9
     # a flush: six gate-closed frames (no evidence), then the lens is clean
-    depth, valid = np.full((H, W), Z, np.float32), np.ones((H, W), bool)
     for t in range(17, 23):
-        maps = ev.update(ev.frame(t, _frame(t * 0.5, False), depth, valid, _pose(t * 0.5)),
-                         reliable=False)
+        maps = ev.update(t, None)
     lo = ev.lens_log_odds[_disk(-3)].mean()
     assert maps.lens[_disk(-3)].mean() < 0.9  # fading during the flush alone
     maps = _run(ev, 17, 0.5, blob=lambda t: False, start=23)
@@ -127,10 +125,8 @@ def test_evidence_decays_after_the_blob_is_washed_off():
 
 def test_gate_closed_frames_add_no_evidence_and_are_not_history():
     ev = LensEvidence(_settings(), K, W, H)
-    depth, valid = np.full((H, W), Z, np.float32), np.ones((H, W), bool)
     for t in range(10):
-        ev.update(ev.frame(t, _frame(t * 0.5, True), depth, valid, _pose(t * 0.5)),
-                  reliable=False)
+        ev.update(t, None)
     assert len(ev.history) == 0
     np.testing.assert_allclose(ev.lens_log_odds, np.log(ev.s.prior / (1 - ev.s.prior)),
                                atol=1e-5)
@@ -241,9 +237,9 @@ def test_free_space_violation_distrusts_depth_read_off_the_lens():
         rgb = _frame(x, False)
         rgb[blob] = 120  # flat: no texture for the NCC
         depth = np.full((H, W), Z, np.float32)
-        m_clean = clean.update(clean.frame(t, rgb, depth.copy(), valid, _pose(x)), True)
+        m_clean = clean.update(t, clean.frame(t, rgb, depth.copy(), valid, _pose(x)))
         depth[blob] = 5.0
-        m = ev.update(ev.frame(t, rgb, depth, valid, _pose(x)), True)
+        m = ev.update(t, ev.frame(t, rgb, depth, valid, _pose(x)))
     assert np.mean(m.untrusted[_disk(-3)] >= 0.5) > 0.9
     assert np.mean(m.untrusted[~_disk(4)] >= 0.5) < 0.01
     assert np.mean(m_clean.untrusted >= 0.5) < 0.01
@@ -254,5 +250,5 @@ def test_free_space_violation_distrusts_depth_read_off_the_lens():
         rgb[blob] = 120
         depth = np.full((H, W), Z, np.float32)
         depth[blob] = 5.0
-        m_off = off.update(off.frame(t, rgb, depth, valid, _pose(x)), True)
+        m_off = off.update(t, off.frame(t, rgb, depth, valid, _pose(x)))
     assert np.mean(m_off.untrusted[_disk(-3)] >= 0.5) < 0.1  # the NCC alone abstains there

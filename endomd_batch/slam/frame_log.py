@@ -11,10 +11,6 @@ import numpy as np
 
 from endomd_batch.slam.mapper import StaticMapper
 
-# α above which a pixel counts as covered by the transient field (the `transient_fraction`
-# column): the composite (Eq. 6) then shows more transient than static colour there
-TRANSIENT_COVER_ALPHA = 0.5
-
 
 class FramePath(str, Enum):
     """Which path gave a frame its pose (the `path` column of frames.csv)."""

@@ -249,20 +249,21 @@ class LensEvidence:
                          np.asarray(pose, np.float64), PatchStats.of(tex, self.s.patch_px),
                          spread <= self.s.occlusion_rel_tol * depth)
 
-    def update(self, cur: LensFrame, reliable: bool) -> LensMaps:
-        """Decay, add frame t's evidence (only when its pose is reliable), and keep the frame as
-        history when reliable. Returns (and keeps as `maps`) the evidence after frame t."""
+    def update(self, position: int, cur: LensFrame | None) -> LensMaps:
+        """Decay, then add frame t's evidence and keep it as history — `cur`, given only when
+        its pose is reliable (None: the evidence just decays; the caller skips building the
+        frame). Returns (and keeps as `maps`) the evidence after frame t at `position`."""
         s = self.s
         self.lens_log_odds = self.prior + self.decay * (self.lens_log_odds - self.prior)
         self.fail_log_odds = self.prior + self.decay * (self.fail_log_odds - self.prior)
         confirmed = np.zeros(self.shape, bool)
-        if reliable:
+        if cur is not None:
             confirmed = self._add(cur)
             self.history.append(cur)
         lim = s.max_log_odds
         np.clip(self.lens_log_odds, -lim, lim, out=self.lens_log_odds)
         np.clip(self.fail_log_odds, -lim, lim, out=self.fail_log_odds)
-        self.last_scene[confirmed] = cur.position
+        self.last_scene[confirmed] = position
         self.maps = self._maps(confirmed)
         return self.maps
 

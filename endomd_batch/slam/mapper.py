@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import torch
 
-from endomd_batch.geometry.pinhole import project
+from endomd_batch.geometry.pinhole import MIN_Z_MM, project
 from endomd_batch.slam.mapping_loss import MapView, mapping_loss
 from endomd_batch.slam.settings import DecompositionSettings, MappingSettings
 from endomd_batch.slam.transient import (
@@ -51,14 +51,12 @@ from endomd_batch.splat.render import (
 from endomd_batch.splat.strategy import DensifyPruneStrategy
 
 # A pixel its frame's transient set covers at least half (α^t ≥ 0.5) shows the artefact more
-# than the tissue behind it: no static Gaussian is densified there (occlusion-aware static).
+# than the tissue behind it in the composite (Eq. 6): no static Gaussian is densified there
+# (occlusion-aware static), and frames.csv's `transient_fraction` counts it as covered.
 COVERED_ALPHA_MIN = 0.5
 # Static trust above one half: the lens evidence holds the pixel more likely tissue than not,
 # so safe mapping with evidence densifies it; at or below, it is left to the transient field.
 TRUSTED_MIN = 0.5
-# Depth floor (mm) of a projected Gaussian centre, so a mean on the camera plane cannot divide
-# by zero when its source pixel is recovered (densified means lie at depths of tens of mm).
-PROVENANCE_MIN_Z_MM = 1e-9
 
 
 @dataclass(frozen=True)
@@ -295,7 +293,7 @@ class StaticMapper:
         w2c = view.world_to_camera.detach().to(new)
         p = new @ w2c[:3, :3].T + w2c[:3, 3]
         cam = self.camera
-        z = p[:, 2].clamp_min(PROVENANCE_MIN_Z_MM)
+        z = p[:, 2].clamp_min(MIN_Z_MM)  # densified means lie tens of mm away
         u, v = project(p[:, 0], p[:, 1], z, cam.fx, cam.fy, cam.cx, cam.cy)
         u = u.round().long().clamp(0, cam.width - 1)
         v = v.round().long().clamp(0, cam.height - 1)

@@ -56,9 +56,10 @@ def track_map_view(mapper: StaticMapper, pose: np.ndarray, dv: DepthView, K: np.
     return Candidate(pose @ r.T, res)
 
 
-def best_map_view(hypotheses: list[Candidate]) -> Candidate | None:
-    """The map view with the highest ρ among those ICP could solve."""
-    solved = [c for c in hypotheses if c.result.solved]
+def best_solved(candidates: list[Candidate]) -> Candidate | None:
+    """The hypothesis with the highest ρ among the solved ones (the first on a tie), or None:
+    of the map views (one joins the keyframes' hypotheses), and of all of them (Eq. 4)."""
+    solved = [c for c in candidates if c.result.solved]
     return max(solved, key=lambda c: c.result.rho) if solved else None
 
 
@@ -66,10 +67,9 @@ def choose(candidates: list[Candidate], passes_gate: Callable[[TrackResult], boo
            ) -> Relocalization:
     """Eq. 4: the solved hypothesis with the highest ρ, accepted if it passes the gate. When
     none is solved, the one the gate judged is the first (the best-retrieved keyframe's)."""
-    good = [c for c in candidates if c.result.solved]
-    if not good:
+    best = best_solved(candidates)
+    if best is None:
         return Relocalization(None, candidates[0] if candidates else None)
-    best = max(good, key=lambda c: c.result.rho)
     return Relocalization(best if passes_gate(best.result) else None, best)
 
 

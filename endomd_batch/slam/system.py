@@ -47,13 +47,7 @@ from endomd_batch.data.framestore import Frame
 from endomd_batch.device import resolve_device
 from endomd_batch.geometry.se3 import inv, rotation_angle_deg
 from endomd_batch.matching.base import Matches, MatchImage
-from endomd_batch.slam.frame_log import (
-    TRANSIENT_COVER_ALPHA,
-    FrameLog,
-    FramePath,
-    SlamResult,
-    TransientFrame,
-)
+from endomd_batch.slam.frame_log import FrameLog, FramePath, SlamResult, TransientFrame
 from endomd_batch.slam.gate import gate, maps_static
 from endomd_batch.slam.lens import LensEvidence, LensMaps
 from endomd_batch.slam.loop_state import (
@@ -64,13 +58,19 @@ from endomd_batch.slam.loop_state import (
     decode_state,
     encode_state,
 )
-from endomd_batch.slam.mapper import MapperSettings, MapStats, MapView, StaticMapper
+from endomd_batch.slam.mapper import (
+    COVERED_ALPHA_MIN,
+    MapperSettings,
+    MapStats,
+    MapView,
+    StaticMapper,
+)
 from endomd_batch.slam.memory import Keyframe, KeyframeBank
 from endomd_batch.slam.motion import interpolate, map_search_path, mean_velocity, prior_step
 from endomd_batch.slam.relocalize import (
     Candidate,
     Relocalization,
-    best_map_view,
+    best_solved,
     choose,
     extend_chain,
     track_map_view,
@@ -279,7 +279,7 @@ class SlamSystem:
             path = map_search_path(s.poses[base], len(s.poses) - base, s.velocity,
                                    self.cfg.memory)
             mem, trk, step = self.cfg.memory, self.cfg.tracking, self.cfg.matching.grid_step_px
-            best = best_map_view([track_map_view(self.mapper, p, dv, self.K, mem, trk, step)
+            best = best_solved([track_map_view(self.mapper, p, dv, self.K, mem, trk, step)
                                   for p in path])
             if best is not None:
                 cands.append(best)
@@ -296,8 +296,8 @@ class SlamSystem:
         if self.lens is None:
             return None, 0.0
         t0 = time.perf_counter()
-        lens = self.lens.update(self.lens.frame(f.position, f.rgb, f.depth, f.valid, o.pose),
-                                reliable=o.reliable)
+        cur = self.lens.frame(f.position, f.rgb, f.depth, f.valid, o.pose) if o.reliable else None
+        lens = self.lens.update(f.position, cur)
         return lens, (time.perf_counter() - t0) * 1000.0
 
     def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool, static: bool,
@@ -344,7 +344,7 @@ class SlamSystem:
             self.on_transient(TransientFrame(
                 f.position, f.index, alpha, rgb,
                 None if lens is None else lens.lens, None if lens is None else lens.lens_mask))
-        return None if tr is None else float((alpha > TRANSIENT_COVER_ALPHA).mean())
+        return None if tr is None else float((alpha > COVERED_ALPHA_MIN).mean())
 
     def _log(self, f: Frame, o: Outcome, is_kf: bool, mapped: bool, ms: tuple[float, float],
              stats: MapStats | None, transient_fraction: float | None,

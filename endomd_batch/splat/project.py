@@ -109,8 +109,8 @@ def _in_frustum(means: torch.Tensor, logit_opacities: torch.Tensor, R: torch.Ten
                 t: torch.Tensor, settings: RenderSettings, log_amin: float) -> torch.Tensor:
     """(M,) indices of the Gaussians between the near and far planes that are opaque enough to
     reach alpha_min anywhere; chosen before any division by depth (no NaN in a gradient)."""
-    z_all = means.detach() @ R.detach()[2] + t.detach()[2]
-    logo_all = torch.nn.functional.logsigmoid(logit_opacities.detach())
+    z_all = means @ R[2] + t[2]  # no_grad: nothing here joins the graph
+    logo_all = torch.nn.functional.logsigmoid(logit_opacities)
     keep = (z_all > settings.near_mm) & (z_all < settings.far_mm) & (logo_all >= log_amin)
     return keep.nonzero().squeeze(1)
 
@@ -164,11 +164,11 @@ def _footprint(means2d: torch.Tensor, cxx: torch.Tensor, cyy: torch.Tensor, det:
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The cut level (squared Mahalanobis radius), the cut ellipse's half extents (M, 2) px, and
     the indices (into the M) of the Gaussians whose ellipse reaches a pixel centre."""
-    level = torch.clamp(2.0 * (logo.detach() - log_amin), max=settings.cutoff_sigma ** 2)
-    hx = (level * cxx.detach()).sqrt()
-    hy = (level * cyy.detach()).sqrt()
-    mx, my = means2d.detach().unbind(-1)
-    ok = ((det.detach() > 0) & (level > 0)
+    level = torch.clamp(2.0 * (logo - log_amin), max=settings.cutoff_sigma ** 2)
+    hx = (level * cxx).sqrt()
+    hy = (level * cyy).sqrt()
+    mx, my = means2d.unbind(-1)
+    ok = ((det > 0) & (level > 0)
           & (mx + hx >= 0) & (mx - hx <= camera.width - 1)
           & (my + hy >= 0) & (my - hy <= camera.height - 1)
           & torch.isfinite(mx) & torch.isfinite(my) & torch.isfinite(hx) & torch.isfinite(hy))
