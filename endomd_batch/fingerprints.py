@@ -107,5 +107,4 @@ def checkpoint_config_hash(config: dict[str, Any]) -> str:
     and the backend it resolves to resume each other's checkpoints, and `auto` resolved to
     another backend on another worker does not."""
     render = {k: v for k, v in config.get("render", {}).items() if k != "backend"}
-    return hash_json({k: (render if k == "render" else v) for k, v in config.items()
-                      if k not in SLAM_NEUTRAL_SECTIONS})
+    return slam_config_hash({**config, "render": render})

@@ -58,3 +58,11 @@ def test_stores_made_before_the_fix_with_the_default_thread_count_stay_valid(tmp
                                         "params": a["ingest_params"]},
                                        sort_keys=True, default=str).encode()).hexdigest()
     assert store_hash(a) == before
+
+
+def test_the_hashes_see_the_default_thread_count():
+    """Stores made before `workers` left the hashes were made with the default and keep their
+    hash only while the value the hashes see is that default."""
+    from endomd_batch.fingerprints import INGEST_CONTENT_NEUTRAL
+
+    assert INGEST_CONTENT_NEUTRAL == {"workers": IngestSettings().workers}

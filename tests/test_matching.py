@@ -100,6 +100,11 @@ def test_every_dis_setting_keys_the_cache():
     import dataclasses
 
     base = matcher_key(DISMatcher())
+    # named here, not derived from the dataclass as settings_dict is: a field added to the
+    # matcher must be decided on (keys the cache or not) by whoever adds it
+    assert sorted(DISMatcher().settings_dict()) == [
+        "clahe_clip", "clahe_tiles", "descriptor_bins", "descriptor_cells", "fb_max_px",
+        "fb_sigma_px", "grid_step_px", "preset"]
     for f in dataclasses.fields(DISMatcher):
         if not f.init or f.name == "name":
             continue

@@ -104,10 +104,12 @@ def test_verify_names_missing_truncated_and_altered_files(tmp_path):
     assert damage == {"static_gaussians.ply": "content differs from the ledger's (same size)",
                       "trajectory.txt": "size 16 B, recorded 800 B",
                       "transient/0000.exr": "missing"}
-    checked, problems = verify_cohort([("s", "slam", out, recs), ("s", "match", out, ()),
-                                       ("s", "export", out, ())])
+    checked, problems = verify_cohort([("s", "slam", out, recs, None), ("s", "match", out, (), None),
+                                       ("s", "export", out, (), None)])
     assert checked == 3 and len(problems) == 4
     assert "no output records" in problems[-1].problem  # export wrote files, none recorded
+    no_mesh = {"export": {"mesh": False}}  # an export with the mesh off writes nothing
+    assert verify_cohort([("s", "export", out, (), no_mesh)]) == (0, [])
 
 
 def _status(root: Path, *args: str) -> subprocess.CompletedProcess:

@@ -25,12 +25,12 @@ from endomd_batch.batch.workers import (
 )
 from endomd_batch.errors import EndoMDError
 from endomd_batch.job.spec import JobResult, JobSpec
+from endomd_batch.job.stages import execute
 
 
 def _task(spec: dict, device: str, recorded: dict, threads: int) -> dict:
     """Runs inside a Ray worker process: one job, its result as a plain dict."""
     set_thread_count(threads)  # as the local workers do, so both give the same results
-    from endomd_batch.job.stages import execute  # its stages load torch: after the threads
     if device.startswith("cuda"):
         device = "cuda"  # Ray sets CUDA_VISIBLE_DEVICES to the GPU it granted
     return asdict(execute(JobSpec.from_dict(spec), device, recorded))

@@ -25,6 +25,7 @@ from endomd_batch.batch.ledger import Ledger, WorkerId
 from endomd_batch.errors import ConfigError, EndoMDError
 from endomd_batch.job.records import OutputRecord
 from endomd_batch.job.spec import STAGES, JobSpec
+from endomd_batch.job.stages import execute
 
 POLL_S = 0.25
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -146,7 +147,6 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                 spawned_at: float) -> None:
     """The body of one worker process."""
     set_thread_count(plan.threads)
-    from endomd_batch.job.stages import execute  # its stages load torch: after the threads
 
     path = Path(ledger_path)
     wid = WorkerId.this_process(f"{plan.name}-{os.getpid()}", plan.device)

@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from endomd_batch.batch.ledger import FINISHED, Ledger, open_existing
-from endomd_batch.job.records import stage_writes_files, verify_cohort
+from endomd_batch.job.records import verify_cohort
 
 _STYLE = {"done": "green", "skipped": "cyan", "running": "yellow", "pending": "white",
           "failed": "bold red"}
@@ -65,13 +65,11 @@ def status(
 def _verify(output_root: Path) -> None:
     """One line per damaged (or unverifiable) file on stderr, a count on stdout."""
     with open_existing(output_root) as ledger:
-        jobs = _finished(ledger)
-        configs = {(r.seq_id, r.stage): json.loads(r.spec).get("config")
-                   for r in ledger.jobs() if r.state in FINISHED}
-        n_open = sum(r.state not in FINISHED for r in ledger.jobs())
+        rows = ledger.jobs()
+        jobs = _finished(ledger, rows)
+    n_open = sum(r.state not in FINISHED for r in rows)
     t0 = time.perf_counter()
-    checked, problems = verify_cohort(
-        jobs, writes_files=lambda seq, stage: stage_writes_files(stage, configs[(seq, stage)]))
+    checked, problems = verify_cohort(jobs)
     for p in problems:
         print(f"error: {p.line()}", file=sys.stderr)
     unfinished = f"; {n_open} jobs not finished, not checked" if n_open else ""
@@ -81,6 +79,13 @@ def _verify(output_root: Path) -> None:
         raise typer.Exit(1)
 
 
-def _finished(ledger: Ledger) -> list[tuple[str, str, Path, tuple]]:
-    return [(r.seq_id, r.stage, Path(json.loads(r.spec)["out_dir"]),
-             ledger.outputs(r.seq_id, r.stage)) for r in ledger.jobs() if r.state in FINISHED]
+def _finished(ledger: Ledger, rows: list) -> list[tuple[str, str, Path, tuple, dict | None]]:
+    """(sequence, stage, output folder, the ledger's records, the job's config) per finished
+    job of `rows` (the ledger's jobs, read once)."""
+    out = []
+    for r in rows:
+        if r.state in FINISHED:
+            spec = json.loads(r.spec)
+            out.append((r.seq_id, r.stage, Path(spec["out_dir"]),
+                        ledger.outputs(r.seq_id, r.stage), spec.get("config")))
+    return out

@@ -24,7 +24,7 @@ from endomd_batch.atomic import write_bytes_atomic
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.faults import fault_point
 from endomd_batch.fingerprints import checkpoint_config_hash
-from endomd_batch.outputs_contract import CHECKPOINT_DIR
+from endomd_batch.outputs_contract import SequenceOutputs
 
 SCHEMA = 2  # 2: the SLAM loop state as slam/loop_state.py encodes it
 
@@ -44,7 +44,7 @@ class CheckpointStore:
     def __init__(self, out_dir: Path, store_hash: str, config_hash: str, backend: str,
                  keep: int = 2):
         """`backend`: the rasterizer this run renders with (`splat.render.resolve_backend`)."""
-        self.dir = Path(out_dir) / CHECKPOINT_DIR
+        self.dir = SequenceOutputs(out_dir).checkpoints
         self.header = {"schema": SCHEMA, "store_hash": store_hash, "config_hash": config_hash,
                        "backend": backend}
         self.keep = keep

@@ -10,7 +10,7 @@ stage and are not recorded.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,18 +110,16 @@ def stage_writes_files(stage: str, config: dict | None) -> bool:
     return True
 
 
-def verify_cohort(jobs: Iterable[tuple[str, str, Path, tuple[OutputRecord, ...]]],
-                  writes_files: Callable[[str, str], bool] | None = None,
+def verify_cohort(jobs: Iterable[tuple[str, str, Path, tuple[OutputRecord, ...], dict | None]],
                   ) -> tuple[int, list[FileProblem]]:
     """Check finished jobs' files: (files checked, problems). `jobs`: (sequence, stage, its
-    output folder, the ledger's records). A job that writes files (`writes_files(sequence,
-    stage)`; by default every stage with files in the contract) but has no records (finished
-    under a ledger from before output records) is a problem too: it cannot be verified."""
+    output folder, the ledger's records, the job's config or None). A job that writes files
+    (`stage_writes_files`) but has no records (finished under a ledger from before output
+    records) is a problem too: it cannot be verified."""
     checked, problems = 0, []
-    for seq_id, stage, out_dir, records in jobs:
+    for seq_id, stage, out_dir, records, config in jobs:
         if not records:
-            if (writes_files(seq_id, stage) if writes_files is not None
-                    else bool(STAGE_FILES[stage])):
+            if stage_writes_files(stage, config):
                 problems.append(FileProblem(seq_id, stage, Path(out_dir),
                                             "no output records in the ledger (finished before "
                                             "they were kept; rerun process to record them)"))

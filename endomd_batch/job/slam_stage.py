@@ -87,6 +87,8 @@ def _restored(fresh: SlamSystem, store: FrameStore, loaded: Loaded) -> SlamSyste
                         device=fresh.device)
     try:
         system.load_state_dict(loaded.state, store.frame)
+    except torch.cuda.OutOfMemoryError:
+        raise  # the machine's trouble, not the checkpoint's: keep it for the next attempt
     except (KeyError, ValueError, TypeError, IndexError, AttributeError, RuntimeError) as exc:
         detail = str(exc).splitlines()[0] if str(exc) else "no detail"
         return f"{type(exc).__name__}: {detail}"[:300]
