@@ -33,7 +33,7 @@ def imported_modules(tree: ast.AST, this: str, modules: set[str]) -> set[str]:
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
-                base = this.split(".")[: -node.level] if node.level else []
+                base = this.split(".")[: -node.level]
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""

@@ -82,9 +82,9 @@ def assert_same_outputs(ref: Path, other: Path) -> int:
     timings (and resume point), HDF5 by content (layout may depend on write order), and the SLAM
     checkpoints (their per-frame log has timings; what they restore is in the outputs).
     Returns how many files were compared."""
-    files = compared_files
-    assert files(ref) == files(other)
-    for rel in files(ref):
+    files = compared_files(ref)
+    assert files == compared_files(other)
+    for rel in files:
         a, b = ref / rel, other / rel
         if a.name == "frames.csv":
             assert _frames_csv_without_timings(a) == _frames_csv_without_timings(b), rel
@@ -107,4 +107,4 @@ def assert_same_outputs(ref: Path, other: Path) -> int:
                     assert ca[k] == cb[k], rel
         else:
             assert a.read_bytes() == b.read_bytes(), rel
-    return len(files(ref))
+    return len(files)

@@ -121,7 +121,6 @@ def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
     chk = check_cohort(root)
     assert chk.states == {"done"} and chk.n_jobs == 15, chk
     assert not chk.leftovers, chk.leftovers  # no temporary left behind
-    # nothing done was done again: every job recorded `ran` once over all the commands
     # every job's work was done exactly once: one `ran`, or found complete after a kill
     assert chk.n_ran + len(chk.found_done) == 15 and not chk.ran_more_than_once, chk
     for seq in GOOD:

@@ -8,11 +8,13 @@ from __future__ import annotations
 import dataclasses
 import io
 from collections import deque
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from pydantic import BaseModel
 from slamfactory import flush_store
 
 from endomd_batch.config import load_config
@@ -55,11 +57,11 @@ def _differences(a, b, path: str, seen: set[int]) -> list[str]:
     if id(a) in seen:  # an object reached twice (e.g. the last transient set): compared once
         return []
     seen.add(id(a))
+    if isinstance(a, (Enum, BaseModel)):  # settings and modes: compared by value
+        return [] if a == b else [f"{path}: {a!r} vs {b!r}"]
     if dataclasses.is_dataclass(a) or hasattr(a, "__dict__"):
-        va = {k: v for k, v in vars(a).items() if not callable(v)}
-        vb = {k: v for k, v in vars(b).items() if not callable(v)}
-        return _differences(va, vb, path, seen)
-    return []  # settings models, enums and the like: equal by construction
+        return _differences(vars(a), vars(b), path, seen)
+    raise TypeError(f"{path}: no comparison for {type(a).__name__}")  # a new kind of state
 
 
 def _system(cfg, store: FrameStore) -> SlamSystem:

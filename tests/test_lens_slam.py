@@ -47,7 +47,8 @@ def test_outputs_carry_the_evidence(reference):
         assert not ch["Y"][~called].any()
     # after the first frames the camera has moved: some pixels have left the prior
     lens_last = read_exr_channels(exrs[-1])["lens"]
-    assert np.abs(lens_last - 0.05).max() > 0.05
+    prior = load_config(None, OVERRIDES).decomposition.lens_evidence.prior
+    assert np.abs(lens_last - prior).max() > prior
 
 
 def test_resume_with_lens_evidence_equals_an_uninterrupted_run(store, reference, tmp_path):

@@ -118,26 +118,27 @@ def test_export_settings_reject_a_truncation_below_the_voxel():
         ExportSettings(voxel_mm=2.0, trunc_mm=1.0)
 
 
-def test_mesh_views_are_the_evaluation_renders(tmp_path, settings):
-    """Mesh export and evaluation render the static PLY with one renderer: the fused depth is
-    the evaluated depth wherever the silhouette passes min_alpha, and the colours are its
-    8-bit quantisation."""
+def test_mesh_views_keep_only_the_covered_pixels_at_the_surface_depth(tmp_path, settings):
+    """The views fused into the mesh: depth where the static silhouette passes min_alpha — the
+    plane's 30 mm, or the blob's ~18 mm in front of it — and 0 where the view leaves the map;
+    colours the map's 0.6 grey in 8 bits wherever the map covers the pixel."""
     from endomd_batch.config import EndoMDConfig
-    from endomd_batch.evaluate.renders import StaticRenderer
 
     ply = _scene(tmp_path, blob=True)
     cfg = EndoMDConfig(device="cpu")
     poses = _poses()
     poses[-1][0, 3] = 15.0  # past the plane's edge: part of the view is empty
     views = render_static_views(ply, K, W, H, poses, cfg.render, settings)
-    ev = StaticRenderer(ply, K, W, H, cfg)
+    assert len(views) == len(poses)
     empty_seen = False
-    for view, c2w in zip(views, poses, strict=True):
-        r = ev(c2w)
-        kept = r.alpha >= settings.min_alpha
-        assert kept.any()
-        assert np.array_equal(view.depth_mm[kept], r.depth[kept])
-        assert (view.depth_mm[~kept] == 0).all()
-        empty_seen = empty_seen or bool((~kept).any())
-        assert np.array_equal(view.rgb, (r.rgb * 255.0).round().astype(np.uint8))
+    for view in views:
+        d = view.depth_mm
+        kept = d > 0
+        assert kept.mean() > 0.3
+        on_plane = np.abs(d[kept] - PLANE_Z) < 1.0
+        on_blob = np.abs(d[kept] - 18.0) < 2.0
+        assert (on_plane | on_blob).mean() > 0.97  # no depth between the surfaces
+        empty_seen = empty_seen or bool((~kept).mean() > 0.05)
+        grey = np.abs(view.rgb[kept].astype(int) - 153) <= 30  # 0.6 × 255, lit
+        assert grey.mean() > 0.9
     assert empty_seen

@@ -25,6 +25,8 @@ import OpenEXR
 import pytest
 from cohortfactory import make_dataset, write_cohort
 
+from endomd_batch.export.exr import read_exr_channels
+
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 # WebGL: no GPU here, so ANGLE on SwiftShader (Chromium's CPU rasterizer); recent Chromium
@@ -207,11 +209,6 @@ def test_report_command_prints_the_page_and_the_folder_size(cohort):
     assert all(p.stat().st_size < 3_000_000 for p in index.parent.rglob("*.html"))
 
 
-def _exr_y(path: Path) -> np.ndarray:
-    with OpenEXR.File(str(path)) as f:
-        return np.array(f.channels()["Y"].pixels, dtype=np.float32)
-
-
 def test_report_pages_load_cleanly_offline_with_every_image(browser, cohort):
     report = cohort["index"].parent
     page = _open(browser, cohort["index"].as_uri())
@@ -235,7 +232,7 @@ def test_report_pages_load_cleanly_offline_with_every_image(browser, cohort):
         # frame's mask (EXR Y) reaches the threshold (with lens evidence on, as in cpu.yaml, a
         # tiny sequence may have none; the planted frame gives the first sequence one)
         seq = url.split("/")[-2]
-        covered = any(float((_exr_y(p) >= 0.5).mean()) > 0
+        covered = any(float((read_exr_channels(p)["Y"] >= 0.5).mean()) > 0
                       for p in (cohort["root"] / seq / "transient").glob("*.exr"))
         if seq == cohort["ids"][0]:
             assert covered, url  # the planted mask
@@ -326,11 +323,10 @@ def test_lens_timeline_shows_the_exr_masks_coverage(browser, cohort):
     x, y = traces["transient mask coverage"]
     expect, expect_lens = {}, {}
     for exr in sorted((seq / "transient").glob("*.exr")):
-        with OpenEXR.File(str(exr)) as f:
-            ch = f.channels()
-            expect[int(exr.stem)] = float(np.mean(ch["Y"].pixels >= 0.5))
-            if "lens" in ch:  # every frame with lens evidence on (cpu.yaml), else the planted
-                expect_lens[int(exr.stem)] = float(np.mean(ch["lens"].pixels >= 0.5))
+        ch = read_exr_channels(exr)
+        expect[int(exr.stem)] = float(np.mean(ch["Y"] >= 0.5))
+        if "lens" in ch:  # every frame with lens evidence on (cpu.yaml), else the planted
+            expect_lens[int(exr.stem)] = float(np.mean(ch["lens"] >= 0.5))
     assert x == sorted(expect) and len(x) == 10
     assert y == pytest.approx([expect[f] for f in x], abs=1e-12)
     mask_share, lens_share = cohort["planted"]

@@ -7,12 +7,11 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from endomd_batch.cli.folders import sequence_dirs
 from endomd_batch.errors import InputError
 from endomd_batch.outputs_contract import (
     SUMMARY_NAME,
-    TRAJECTORY_NAME,
     SequenceOutputs,
-    sequence_output_dirs,
 )
 from endomd_batch.paths import writable_file
 
@@ -46,13 +45,8 @@ def evaluate(
     from endomd_batch.evaluate.sequence import evaluate_sequence, run_config
     from endomd_batch.evaluate.summary import is_ablation, summary_rows, table2, write_summary
 
-    if not output.is_dir():
-        raise InputError("output folder not found", output)
-    single = SequenceOutputs(output).is_sequence_output()
-    dirs = sequence_output_dirs(output)
-    if not dirs:
-        raise InputError(f"no sequence outputs here (no {TRAJECTORY_NAME} in it or its "
-                         "sub-folders)", output)
+    dirs = sequence_dirs(output)
+    single = dirs == [output]
     for d in dirs:  # metrics.json in each, summary.csv at the root: say now if they cannot be
         writable_file(SequenceOutputs(d).metrics, "metrics file")
     if not single:

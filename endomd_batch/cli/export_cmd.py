@@ -8,12 +8,13 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from endomd_batch.cli.folders import sequence_dirs
 from endomd_batch.config import load_config
 from endomd_batch.device import resolve_device
-from endomd_batch.errors import EndoMDError, InputError
+from endomd_batch.errors import EndoMDError
 from endomd_batch.job.spec import JobSpec
 from endomd_batch.job.stages import execute
-from endomd_batch.outputs_contract import TRAJECTORY_NAME, SequenceOutputs, sequence_output_dirs
+from endomd_batch.outputs_contract import SequenceOutputs
 from endomd_batch.paths import writable_file
 
 
@@ -21,17 +22,6 @@ def export_device(config_device: str) -> str:
     """The run's device when this machine has it, else the CPU (a mesh fused on the CPU from a
     GPU run's outputs differs from the GPU's only by the rasterizers' float rounding)."""
     return str(resolve_device(config_device, fall_back_to_cpu=True))
-
-
-def sequence_dirs(path: Path) -> list[Path]:
-    """`path` itself when it is a sequence output folder, else its sequence subfolders."""
-    if not path.is_dir():
-        raise InputError("not a folder", path)
-    found = sequence_output_dirs(path)
-    if not found:
-        raise InputError(f"no sequence output here (no {TRAJECTORY_NAME} in it or its "
-                         "subfolders)", path)
-    return found
 
 
 def export(

@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 
 from endomd_batch.errors import InputError
-from endomd_batch.outputs_contract import REPORT_DIR, SequenceOutputs
+from endomd_batch.outputs_contract import REPORT_DIR, SequenceOutputs, sequence_output_dirs
 from endomd_batch.paths import writable_dir
 
 
@@ -28,9 +28,8 @@ def report(
     writable_dir(output_root / REPORT_DIR, "report folder")
     console = Console(stderr=True)
     if evaluate_missing:
-        for d in sorted(p for p in output_root.iterdir() if p.is_dir()):
-            outs = SequenceOutputs(d)
-            if outs.is_sequence_output() and not outs.is_evaluated():
+        for d in sequence_output_dirs(output_root):
+            if not SequenceOutputs(d).is_evaluated():
                 with console.status(f"evaluating {d.name}…"):
                     evaluate_sequence(d)
     with console.status("report…"):

@@ -213,11 +213,12 @@ def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
                   gt: GroundTruth | None, rows: list[dict[str, str]]) -> tuple[dict, dict]:
     """PSNR / SSIM / LPIPS, depth RMSE and transient-mask scores over the processed frames."""
     ev = cfg.evaluation
-    ply = SequenceOutputs(out_dir).static_ply
+    outs = SequenceOutputs(out_dir)
+    ply = outs.static_ply
     if not ply.is_file():
         reason = "no static_gaussians.ply"
         return _unavailable(reason), _unavailable(reason)
-    ts, P = read_tum(SequenceOutputs(out_dir).trajectory)
+    ts, P = read_tum(outs.trajectory)
     pose_of = {int(round(t)): T for t, T in zip(ts, P)}
     pos_of = {int(i): p for p, i in enumerate(store.frame_index)}
     frames = [int(r["frame"]) for r in rows][:: ev.render_stride_frames]
