@@ -98,11 +98,6 @@ def wait_held(flag_dir: Path, proc: subprocess.Popen, timeout_s: float) -> Held 
     return None
 
 
-def release_all(flag_dir: Path) -> None:
-    for flag in Path(flag_dir).glob("*.held"):
-        flag.unlink(missing_ok=True)
-
-
 def kill(pid: int) -> bool:
     try:
         os.kill(pid, signal.SIGKILL)

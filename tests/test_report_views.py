@@ -221,3 +221,13 @@ def test_lens_timeline_without_lens_channel_or_labels(mask_run):
     tl = lens_timeline(out, rows, load_config(None), None)
     assert tl.lens is None and tl.flush is None and tl.flush_intervals() == []
     assert tl.lens_fraction.tolist() == [0.25] * len(rows)
+
+
+def test_the_decimation_note_follows_the_budget_the_mesh_was_decimated_to():
+    from endomd_batch.report.view3d import decimation_method
+
+    assert decimation_method(60_000, 60_000) is None
+    assert decimation_method(60_001, 60_000) == "quadric decimation"
+    assert decimation_method(240_001, 60_000).startswith("vertex clustering")
+    # a smaller budget clusters first at its own 4×, not at the default budget's
+    assert decimation_method(20_001, 5_000).startswith("vertex clustering")

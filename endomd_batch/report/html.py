@@ -196,10 +196,8 @@ def _figure_html(fig, div_id: str, post_script: str | None = None) -> str:
 
 def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
     from endomd_batch.report.view3d import (
-        CLUSTER_FIRST,
         DIV_ID,
         LINK_CAMERAS_JS,
-        MAX_TRIANGLES,
         scene_data,
         view_figure,
     )
@@ -209,11 +207,9 @@ def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
     notes = []
     if data.mesh is None:
         notes.append("no readable mesh.ply (export did not run, failed or left a damaged file)")
-    elif data.mesh_triangles_in > len(data.mesh[1]):
-        how = ("vertex clustering, then quadric decimation"
-               if data.mesh_triangles_in > CLUSTER_FIRST * MAX_TRIANGLES else "quadric decimation")
+    elif data.mesh_decimation is not None:
         notes.append(f"mesh decimated from {data.mesh_triangles_in} to {len(data.mesh[1])} "
-                     f"triangles (open3d {how}, vertex colours kept)")
+                     f"triangles (open3d {data.mesh_decimation}, vertex colours kept)")
     if data.points is None:
         notes.append("no static_gaussians.ply")
     elif data.points_in > len(data.points[0]):

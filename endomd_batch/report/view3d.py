@@ -39,6 +39,14 @@ class SceneData:
     frames: list[int]  # frame index per row of est
     gt: np.ndarray | None  # (M, 3) ground-truth centres in the map's frame
     poses: dict[int, np.ndarray]  # frame → camera-to-world
+    mesh_decimation: str | None = None  # how the mesh was brought within the budget (None: not)
+
+
+def decimation_method(n_in: int, max_triangles: int) -> str | None:
+    """How `decimated_mesh` brings n_in triangles within max_triangles (None: it keeps them)."""
+    if n_in > CLUSTER_FIRST * max_triangles:
+        return "vertex clustering, then quadric decimation"
+    return "quadric decimation" if n_in > max_triangles else None
 
 
 def decimated_mesh(path: Path, max_triangles: int = MAX_TRIANGLES):
@@ -48,7 +56,7 @@ def decimated_mesh(path: Path, max_triangles: int = MAX_TRIANGLES):
 
     mesh = o3d.io.read_triangle_mesh(str(path))
     n_in = len(mesh.triangles)
-    if n_in > CLUSTER_FIRST * max_triangles:
+    if (decimation_method(n_in, max_triangles) or "").startswith("vertex clustering"):
         # the quadric is the slow part on a big mesh (1.1 M triangles: 44 s alone, 14 s after
         # clustering, measured on a shared 2-core CPU): cluster first (vertices and colours
         # averaged) to about CLUSTER_FIRST × the budget, with a cell whose area matches that
@@ -114,7 +122,8 @@ def scene_data(out_dir: Path, metrics: dict, max_triangles: int = MAX_TRIANGLES,
                   if outs.static_ply.is_file() else (None, 0))
     frames = [int(round(t)) for t in ts_e]
     return SceneData(mesh, n_tri, pts, n_pts, P[:, :3, 3], frames,
-                     gt_in_map_frame(out_dir, metrics, ts_e, P), dict(zip(frames, P)))
+                     gt_in_map_frame(out_dir, metrics, ts_e, P), dict(zip(frames, P)),
+                     decimation_method(n_tri, max_triangles) if mesh is not None else None)
 
 
 def _typed(a: np.ndarray) -> dict:
