@@ -31,8 +31,12 @@ def flush_store(root: Path, *, seed: int, frames: int, flush_frames: int, debris
 
 def reference_run(store: Path, out: Path, overrides: list[str]) -> SlamStageResult:
     """An uninterrupted run on one torch thread (what resumed runs are compared with)."""
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    res = run_slam_stage(store, out, load_config(None, overrides))
+    try:
+        res = run_slam_stage(store, out, load_config(None, overrides))
+    finally:
+        torch.set_num_threads(threads)
     assert res.resumed_from is None
     return res
 

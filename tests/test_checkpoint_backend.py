@@ -6,10 +6,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from slamfactory import interrupted_run, store_fixture
 
-from endomd_batch.config import IngestSettings, load_config
-from endomd_batch.data.ingest import ingest_sequence
-from endomd_batch.data.synth import SynthSpec, generate_sequence
+from endomd_batch.config import load_config
 from endomd_batch.job.checkpoints import CheckpointStore
 from endomd_batch.job.slam_stage import run_slam_stage
 from endomd_batch.splat.raster_cpp import kernel_available
@@ -29,32 +28,16 @@ def test_a_checkpoint_of_another_backend_is_refused_with_a_note(tmp_path):
     assert loaded is not None and loaded.n_processed == 3 and len(notes) == 1
 
 
-class Interrupt(Exception):
-    pass
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("backend")
-    generate_sequence(root, SynthSpec(name="s", frames=8, width=337, height=270, seed=3,
-                                      flush_count=0, drop_count=1, debris_count=0))
-    ingest_sequence(root / "s", root / "frames.h5", IngestSettings(width_px=84, height_px=67))
-    return root / "frames.h5"
+store = store_fixture("backend", seed=3, frames=10, flush_frames=2, debris_count=0,
+                      width_px=84, height_px=67)
 
 
 def _interrupted(store: Path, out: Path, backend: str, stop_after: int) -> None:
-    def progress(done, total, log):
-        if done == stop_after:
-            raise Interrupt
-
-    with pytest.raises(Interrupt):
-        run_slam_stage(store, out, load_config(None, [*BASE, f"render.backend={backend}"]),
-                       progress=progress)
+    interrupted_run(store, out, [*BASE, f"render.backend={backend}"], stop_after)
 
 
 @pytest.mark.skipif(not kernel_available(), reason="the fused CPU kernel is not built here")
-def test_resume_follows_the_resolved_backend(store, tmp_path):
-    torch.set_num_threads(1)
+def test_resume_follows_the_resolved_backend(store, tmp_path, one_torch_thread):
     out = tmp_path / "run"
     _interrupted(store, out, "cpp", stop_after=5)  # checkpoint after 3 frames
     notes: list[str] = []

@@ -7,7 +7,7 @@ import filecmp
 import numpy as np
 import pytest
 import torch
-from slamfactory import Interrupt, reference_fixture, store_fixture
+from slamfactory import interrupted_run, reference_fixture, store_fixture
 
 from endomd_batch.config import load_config
 from endomd_batch.export.exr import read_exr_channels
@@ -51,15 +51,9 @@ def test_outputs_carry_the_evidence(reference):
     assert np.abs(lens_last - prior).max() > prior
 
 
-def test_resume_with_lens_evidence_equals_an_uninterrupted_run(store, reference, tmp_path):
-    torch.set_num_threads(1)
-
-    def progress(done, total, log):
-        if done == 10:
-            raise Interrupt
-
-    with pytest.raises(Interrupt):
-        run_slam_stage(store, tmp_path, load_config(None, OVERRIDES), progress=progress)
+def test_resume_with_lens_evidence_equals_an_uninterrupted_run(store, reference, tmp_path,
+                                                              one_torch_thread):
+    interrupted_run(store, tmp_path, OVERRIDES, stop_after=10)
     res = run_slam_stage(store, tmp_path, load_config(None, OVERRIDES))
     assert res.resumed_from == 8
     assert filecmp.cmp(reference / "trajectory.txt", tmp_path / "trajectory.txt", shallow=False)
@@ -76,9 +70,8 @@ def test_resume_with_lens_evidence_equals_an_uninterrupted_run(store, reference,
     assert fa == fb
 
 
-def test_evidence_without_the_transient_field(store, tmp_path):
+def test_evidence_without_the_transient_field(store, tmp_path, one_torch_thread):
     """Decomposition off: the evidence still weights the static map and is exported alone."""
-    torch.set_num_threads(1)
     run_slam_stage(store, tmp_path, load_config(None, OVERRIDES + ["decomposition.enabled=false"]))
     rows = read_frames_csv(tmp_path / "frames.csv")
     assert all(r["transient_fraction"] == "" for r in rows)
