@@ -134,9 +134,9 @@ def test_gate_closed_frames_add_no_evidence_and_are_not_history():
 
 def test_patch_ncc_is_gain_and_offset_invariant():
     a = _noise(3, (40, 40), 1.0)
-    ncc, _ = patch_ncc(a, 1.3 * a + 0.2, 7, 1e-4)
+    ncc = patch_ncc(a, 1.3 * a + 0.2, 7, 1e-4)
     assert ncc[5:-5, 5:-5].min() > 0.99
-    flat, _ = patch_ncc(np.zeros_like(a), a, 7, 0.02)
+    flat = patch_ncc(np.zeros_like(a), a, 7, 0.02)
     assert np.abs(flat).max() < 1e-3
 
 

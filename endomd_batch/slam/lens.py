@@ -121,16 +121,15 @@ def texture_image(rgb: np.ndarray, sigma_px: float) -> np.ndarray:
     return log - cv2.GaussianBlur(log, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
 
 
-def patch_ncc(a: np.ndarray, b: np.ndarray, patch_px: int, noise: float
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """(NCC, std of a) over square patches of side `patch_px` centred on every pixel.
+def patch_ncc(a: np.ndarray, b: np.ndarray, patch_px: int, noise: float) -> np.ndarray:
+    """NCC over square patches of side `patch_px` centred on every pixel (the evidence computes
+    the same through `_ncc` with each frame's patch statistics kept from its entry).
 
     NCC = cov(a, b) / sqrt((var a + σ²)(var b + σ²)): zero-mean, so per-patch gain and offset
     do not matter; σ = `noise` regularises it, so a flat patch correlates with nothing (≈ 0)
     instead of with noise."""
     a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
-    sa = PatchStats.of(a, patch_px)
-    return _ncc(a, sa, b, PatchStats.of(b, patch_px), patch_px, noise), np.sqrt(sa.var)
+    return _ncc(a, PatchStats.of(a, patch_px), b, PatchStats.of(b, patch_px), patch_px, noise)
 
 
 def rigid_flow(depth: np.ndarray, K: np.ndarray, cur_to_prev: np.ndarray
