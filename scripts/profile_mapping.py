@@ -63,6 +63,9 @@ def _instrument(acc: dict) -> None:
     except ImportError:
         rc = None
     if rc is not None:
+        import endomd_batch.splat.project_cpp as pc  # the cpp backend's fused projection
+
+        pc.project_fused = _timed(acc, "projection", pc.project_fused)
         for name, key in (("_bin", "binning"), ("_blend_forward", "blend fwd"),
                           ("_blend_backward", "blend bwd")):
             if hasattr(rc, name):

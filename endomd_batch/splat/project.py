@@ -115,19 +115,21 @@ def _in_frustum(means: torch.Tensor, logit_opacities: torch.Tensor, R: torch.Ten
     return keep.nonzero().squeeze(1)
 
 
+def fov_limits(camera: Camera) -> tuple[float, float, float, float]:
+    """(-min, max) of x/z, then of y/z, in the perspective map's Jacobian: 1.3x the field of view,
+    so that Gaussians far outside the image do not get huge footprints (as 3DGS and gsplat)."""
+    tan_x, tan_y = 0.5 * camera.width / camera.fx, 0.5 * camera.height / camera.fy
+    return (camera.cx / camera.fx + 0.3 * tan_x, (camera.width - camera.cx) / camera.fx + 0.3 * tan_x,
+            camera.cy / camera.fy + 0.3 * tan_y, (camera.height - camera.cy) / camera.fy + 0.3 * tan_y)
+
+
 def _perspective(p: torch.Tensor, camera: Camera
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pixel centres (M, 2) of camera-frame means `p`, the (M, 2, 3) Jacobian of the
     perspective map there, and the depths z (M,)."""
     x, y, z = p.unbind(-1)
     fx, fy = camera.fx, camera.fy
-    # Jacobian of the perspective map, with x/z and y/z limited to 1.3x the field of view so that
-    # Gaussians far outside the image do not get huge footprints (as 3DGS and gsplat).
-    tan_x, tan_y = 0.5 * camera.width / fx, 0.5 * camera.height / fy
-    lim_xp = (camera.width - camera.cx) / fx + 0.3 * tan_x
-    lim_xn = camera.cx / fx + 0.3 * tan_x
-    lim_yp = (camera.height - camera.cy) / fy + 0.3 * tan_y
-    lim_yn = camera.cy / fy + 0.3 * tan_y
+    lim_xn, lim_xp, lim_yn, lim_yp = fov_limits(camera)
     inv_z = 1.0 / z
     tx = (x * inv_z).clamp(-lim_xn, lim_xp)
     ty = (y * inv_z).clamp(-lim_yn, lim_yp)

@@ -38,7 +38,9 @@ from endomd_batch.splat.settings import RenderSettings
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
+_CSRC = Path(__file__).with_name("csrc")
+SOURCES = (_CSRC / "rasterize_cpu.cpp", _CSRC / "project_cpu.cpp")  # compiled
+HEADERS = (_CSRC / "project_cpu.h",)
 EXT_NAME = "endomd_raster_cpu"
 
 
@@ -86,7 +88,8 @@ def build_kernel(verbose: bool = False):
     if shutil.which("ninja") is None and shutil.which("ninja", path=bindir):
         os.environ["PATH"] = bindir + os.pathsep + path
     try:
-        mod = cpp_extension.load(name=EXT_NAME, sources=[str(SOURCE)], extra_cflags=cflags(),
+        mod = cpp_extension.load(name=EXT_NAME, sources=[str(p) for p in SOURCES],
+                                 extra_cflags=cflags(),
                                  build_directory=str(d), verbose=verbose)
     finally:
         if os.environ.get("PATH", "") != path:
@@ -99,8 +102,10 @@ TAG_NAME = "endomd_source.sha256"  # beside the built module: what it was built 
 
 
 def source_tag() -> str:
-    """What a build depends on: the C++ source, the compiler flags and the torch version."""
-    h = hashlib.sha256(SOURCE.read_bytes())
+    """What a build depends on: the C++ sources, the compiler flags and the torch version."""
+    h = hashlib.sha256()
+    for path in SOURCES + HEADERS:
+        h.update(path.read_bytes())
     h.update(" ".join(cflags()).encode())
     h.update(torch.__version__.encode())
     return h.hexdigest()

@@ -109,12 +109,17 @@ def render_field(gaussians, camera: Camera, world_to_camera: torch.Tensor,
         rgb, depth_sum, alpha, visible = render_gsplat(gaussians, camera, world_to_camera, settings)
     else:
         if backend == "cpp":
-            from endomd_batch.splat.raster_cpp import rasterize_cpp as rasterize
-        else:
-            from endomd_batch.splat.raster_torch import rasterize_torch as rasterize
+            from endomd_batch.splat.project_cpp import project_fused
+            from endomd_batch.splat.raster_cpp import load_kernel, rasterize_cpp
 
-        proj = project(gaussians, camera, world_to_camera, settings)
-        rgb, depth_sum, alpha = rasterize(proj, camera, settings)
+            ext = load_kernel()
+            proj = project_fused(gaussians, camera, world_to_camera, settings, ext)
+            rgb, depth_sum, alpha = rasterize_cpp(proj, camera, settings, ext)
+        else:
+            from endomd_batch.splat.raster_torch import rasterize_torch
+
+            proj = project(gaussians, camera, world_to_camera, settings)
+            rgb, depth_sum, alpha = rasterize_torch(proj, camera, settings)
         visible = proj.visible_mask()
     thr = settings.depth_alpha_min
     depth = torch.where(alpha > thr, depth_sum / alpha.clamp_min(thr), torch.zeros_like(alpha))

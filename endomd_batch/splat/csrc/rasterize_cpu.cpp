@@ -15,6 +15,8 @@
 // backward are bit-identical for any thread count (no float atomics).
 #include <torch/extension.h>
 
+#include "project_cpu.h"
+
 #include <ATen/Parallel.h>
 
 #include <algorithm>
@@ -540,7 +542,10 @@ std::vector<at::Tensor> backward(at::Tensor grad_out, at::Tensor means2d, at::Te
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.doc() = "endomd-batch fused CPU rasterizer (binning, blending forward and backward)";
+  m.doc() = "endomd-batch fused CPU rasterizer (projection, binning, blending forward and "
+            "backward)";
+  m.def("project_forward", &project_forward, "EWA projection of the visible Gaussians");
+  m.def("project_backward", &project_backward, "gradients of the projection");
   m.def("bin_tiles", &bin_tiles, "depth-sorted per-tile Gaussian lists");
   m.def("forward", &forward, "front-to-back blending: (H, W, 5) [rgb, z, 1]-weighted sums");
   m.def("backward", &backward, "gradients of the blending w.r.t. means2d, conics, log-opacities, colours, depths");
