@@ -25,7 +25,6 @@
 #include <cstdint>
 #include <cstring>
 #include <numeric>
-#include <type_traits>
 #include <vector>
 
 namespace {
@@ -205,7 +204,7 @@ void gather_tile(int64_t s, int64_t e, const int64_t* pg, const T* m2, const T* 
 // A tile: TS > 0 is its side at compile time (the default 8: fixed-length, vectorised rows),
 // TS = 0 a run-time side. Lanes: row-major pixels; T = 0 marks a terminated pixel (or one
 // outside the image): it never counts again.
-template <typename T, int TS>
+template <int TS>
 struct Tile {
   int64_t ts, P, x0, y0, rows, cols;  // rows/cols inside the image
   Tile(int64_t t, int64_t n_tx, int64_t ts_rt, int64_t W, int64_t H)
@@ -239,8 +238,8 @@ ENDOMD_INLINE bool blend_row(const GaussRec<T>& d, int64_t n, T x0, T py, T* __r
 }
 
 template <typename T, int TS>
-ENDOMD_INLINE void tile_forward_body(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K,
-                                     T* __restrict out, int64_t W, T amax, T tmin) {
+void tile_forward(const Tile<TS>& tl, const GaussRec<T>* buf, int64_t K, T* __restrict out,
+                  int64_t W, T amax, T tmin) {
   const int64_t ts = tl.ts, P = tl.P;
   std::vector<T> tr(P, T(0)), acc(5 * P, T(0)), al(ts), w(ts);
   std::vector<char> alive(ts, 0);
@@ -314,9 +313,8 @@ __attribute__((noinline)) void bwd_row(const GaussRec<T>& d, int64_t len_rt,
 }
 
 template <typename T, int TS>
-ENDOMD_INLINE void tile_backward_body(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K,
-                                      const T* __restrict go, T* __restrict rows_out, int64_t W,
-                                      T amax, T tmin) {
+void tile_backward(const Tile<TS>& tl, const GaussRec<T>* buf, int64_t K,
+                   const T* __restrict go, T* __restrict rows_out, int64_t W, T amax, T tmin) {
   const int64_t ts = tl.ts, P = tl.P;
   const int64_t len = TS > 0 ? TS : ts;
   // forward again, keeping alpha and T before each (Gaussian, processed row) lane
@@ -369,17 +367,6 @@ ENDOMD_INLINE void tile_backward_body(const Tile<T, TS>& tl, const GaussRec<T>* 
   }
 }
 
-template <typename T, int TS>
-void tile_forward(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K, T* out, int64_t W,
-                  T amax, T tmin) {
-  tile_forward_body<T, TS>(tl, buf, K, out, W, amax, tmin);
-}
-template <typename T, int TS>
-void tile_backward(const Tile<T, TS>& tl, const GaussRec<T>* buf, int64_t K, const T* go,
-                   T* rows, int64_t W, T amax, T tmin) {
-  tile_backward_body<T, TS>(tl, buf, K, go, rows, W, amax, tmin);
-}
-
 // The per-Gaussian inputs of a render and its tile binning (pairs sorted by tile, then depth).
 struct Binned {
   const at::Tensor &means2d, &conics, &logo, &colors, &depths, &level, &extent, &tile_off,
@@ -401,7 +388,7 @@ void for_each_tile(const Binned& b, const Body& body) {
   parallel_items(n_tx * n_ty, [&](int64_t t) {
     const int64_t s = to[t], e = to[t + 1];
     if (s == e) return;
-    Tile<T, TS> tl(t, n_tx, b.ts, b.W, b.H);
+    Tile<TS> tl(t, n_tx, b.ts, b.W, b.H);
     std::vector<GaussRec<T>> buf;
     gather_tile(s, e, pg, m2, con, lo, lev, col, z, ext, tl.y0, tl.rows, buf);
     body(tl, buf.data(), s, e - s);
@@ -417,7 +404,7 @@ void forward_tiles(const at::Tensor& means2d, const at::Tensor& conics, const at
   const Binned b{means2d, conics, logo, colors, depths, level, extent, tile_off, pair_gauss,
                  W, H, ts};
   T* o = out.data_ptr<T>();
-  for_each_tile<T, TS>(b, [&](const Tile<T, TS>& tl, const GaussRec<T>* g, int64_t, int64_t k) {
+  for_each_tile<T, TS>(b, [&](const Tile<TS>& tl, const GaussRec<T>* g, int64_t, int64_t k) {
     tile_forward<T, TS>(tl, g, k, o, W, amax, tmin);
   });
 }
@@ -448,7 +435,7 @@ void backward_tiles(const at::Tensor& grad_out, const at::Tensor& means2d,
                  W, H, ts};
   const T* go = grad_out.data_ptr<T>();
   T* rw = rows.data_ptr<T>();
-  for_each_tile<T, TS>(b, [&](const Tile<T, TS>& tl, const GaussRec<T>* g, int64_t s,
+  for_each_tile<T, TS>(b, [&](const Tile<TS>& tl, const GaussRec<T>* g, int64_t s,
                               int64_t k) {
     tile_backward<T, TS>(tl, g, k, go, rw + s * kR, W, amax, tmin);
   });
