@@ -16,6 +16,7 @@ import numpy as np
 
 from endomd_batch.atomic import atomic_path
 from endomd_batch.errors import InputError
+from endomd_batch.export.open3d_core import open3d_core
 from endomd_batch.export.settings import ExportSettings
 from endomd_batch.outputs_contract import SequenceOutputs
 from endomd_batch.splat.static_map import StaticMapRenderer
@@ -68,7 +69,7 @@ def render_static_views(ply_path: Path, K: np.ndarray, width: int, height: int,
 
 def fuse_tsdf(views: list[RGBDView], settings: ExportSettings):
     """open3d ScalableTSDFVolume over the views (0.19's `ScalableTSDFVolume`; design §5)."""
-    import open3d as o3d
+    o3d = open3d_core()
 
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=settings.voxel_mm, sdf_trunc=settings.trunc_mm,
@@ -101,7 +102,7 @@ def remove_fragments(mesh, settings: ExportSettings) -> tuple[object, int]:
 
 def canonical_mesh(mesh):
     """The same mesh with vertices and triangles sorted, so equal geometry gives equal bytes."""
-    import open3d as o3d
+    o3d = open3d_core()
 
     v = np.asarray(mesh.vertices)
     order = np.lexsort(v.T[::-1])
@@ -122,7 +123,7 @@ def canonical_mesh(mesh):
 
 
 def write_mesh(path: Path, mesh) -> None:
-    import open3d as o3d
+    o3d = open3d_core()
 
     with atomic_path(path) as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
