@@ -9,6 +9,14 @@ inside the workers), exports (the TSDF mesh stage) and worker start-up (spawn + 
 worker). SLAM checkpoints are written inside the SLAM stage and are counted in its time.
 "cores used" = the workers' CPU time / wall time: on a shared machine it shows how much of the
 cores the run actually got ("load before" = the 1-minute load average when the run started).
+
+The second table splits the same costs into CPU time (what a shared machine does not inflate):
+per job (the ledger and the export's own work) and per worker, paid once by each worker process
+whatever the cohort's size (its start-up, and loading open3d at its first export, which the
+workers time apart). The per-worker part is also shown amortised over the real cohort this tool
+is for (169 sequences of ~400 frames, SLAM CPU per frame as measured here). "waiting" is the
+time workers had nothing ready to run (the next job was held by another worker; on the demo the
+third sequence leaves one of two workers idle).
 """
 
 from __future__ import annotations
@@ -22,6 +30,9 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (see README: threads)
+# this checkout's package, not whichever one the environment installed (a script's own folder,
+# not the working directory, is what Python puts first on sys.path); the workers inherit it
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import yaml  # noqa: E402
 from rich.console import Console  # noqa: E402
@@ -33,6 +44,7 @@ from endomd_batch.batch.manifest import load_manifest  # noqa: E402
 from endomd_batch.outputs_contract import LEDGER_NAME  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+REAL_COHORT_FRAMES = 169 * 400  # C3VDv2: 169 sequences of ~400 frames
 
 
 def small_manifest(tmp: Path, n: int, frames: int) -> Path:
@@ -52,20 +64,33 @@ def small_manifest(tmp: Path, n: int, frames: int) -> Path:
     return path
 
 
+def _collect(events: list) -> dict:
+    """Sums over the workers' events: ledger time, start-up, first-use loads, waiting, and per
+    stage the jobs' wall and CPU seconds."""
+    c = {"ledger": 0.0, "startup": 0.0, "startup_cpu": 0.0, "first_use": 0.0,
+         "first_use_cpu": 0.0, "waiting": 0.0, "stage_cpu": {}}
+    for ev in events:
+        c["ledger"] += ev.ledger_s
+        c["first_use"] += ev.first_use_s
+        c["first_use_cpu"] += ev.first_use_cpu_s
+        if ev.kind == "ready":
+            c["startup"] += ev.seconds
+            c["startup_cpu"] += ev.cpu_s
+        elif ev.kind == "exit":
+            c["waiting"] += ev.seconds
+        elif ev.kind == "end" and ev.stage is not None:
+            c["stage_cpu"][ev.stage] = c["stage_cpu"].get(ev.stage, 0.0) + ev.cpu_s
+    return c
+
+
 def run_once(manifest: Path, out_root: Path, workers: int) -> dict:
     m = load_manifest(manifest)
     m = m.model_copy(update={"output_root": out_root.resolve()})
-    ledger_s, startup = [0.0], []
-
-    def on_event(ev):
-        ledger_s[0] += ev.ledger_s
-        if ev.kind == "ready":
-            startup.append(ev.seconds)
-
+    events: list = []
     load = os.getloadavg()[0]  # other work on the machine shares the cores
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    outcomes = run_cohort(m, log=lambda s: None, on_event=on_event,
+    outcomes = run_cohort(m, log=lambda s: None, on_event=events.append,
                           options=RunOptions(workers=workers, devices="cpu"))
     wall = time.perf_counter() - t0
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the joined worker processes
@@ -82,7 +107,58 @@ def run_once(manifest: Path, out_root: Path, workers: int) -> dict:
         if r.stage == "slam":
             frames += r.n_frames or 0
     return {"workers": workers, "wall": wall, "frames": frames, "stages": by_stage,
-            "ledger": ledger_s[0], "startup": sum(startup), "cpu": cpu, "load": load}
+            "cpu": cpu, "load": load, **_collect(events)}
+
+
+def _main_table(results: list[dict], title: str) -> Table:
+    base = results[0]["frames"] / results[0]["wall"]
+    t = Table(title=title)
+    for col in ("workers", "load before", "wall s", "cores used", "SLAM frames", "frames/s",
+                "throughput ×", "SLAM s", "export s", "ledger s", "start-up s",
+                "overhead % of SLAM", "incl. start-up %"):
+        t.add_column(col, justify="right")
+    for r in results:
+        slam = r["stages"].get("slam", 0.0)
+        over = r["ledger"] + r["stages"].get("export", 0.0)
+        fps = r["frames"] / r["wall"]
+        t.add_row(str(r["workers"]), f"{r['load']:.1f}", f"{r['wall']:.1f}",
+                  f"{r['cpu'] / r['wall']:.2f}", str(r["frames"]), f"{fps:.2f}",
+                  f"{fps / base:.2f}", f"{slam:.1f}", f"{r['stages'].get('export', 0.0):.1f}",
+                  f"{r['ledger']:.2f}", f"{r['startup']:.1f}", f"{100 * over / slam:.1f}",
+                  f"{100 * (over + r['startup']) / slam:.1f}")
+    return t
+
+
+def _split_table(results: list[dict]) -> Table:
+    t = Table(title="the same costs in CPU seconds: per job, and per worker (paid once)")
+    for col in ("workers", "SLAM CPU s", "export work CPU s", "ledger s", "per-job % of SLAM",
+                "start-up CPU s", "open3d load CPU s", "per-worker s", "all-in % of SLAM",
+                "per-worker % at 169×400 fr", "waiting s"):
+        t.add_column(col, justify="right")
+    for r in results:
+        slam = r["stage_cpu"].get("slam", 0.0)
+        export_work = r["stage_cpu"].get("export", 0.0) - r["first_use_cpu"]
+        per_job = export_work + r["ledger"]
+        fixed = r["startup_cpu"] + r["first_use_cpu"]
+        real_slam = slam / r["frames"] * REAL_COHORT_FRAMES
+        t.add_row(str(r["workers"]), f"{slam:.1f}", f"{export_work:.2f}", f"{r['ledger']:.2f}",
+                  f"{100 * per_job / slam:.1f}", f"{r['startup_cpu']:.1f}",
+                  f"{r['first_use_cpu']:.1f}", f"{fixed:.1f}",
+                  f"{100 * (per_job + fixed) / slam:.1f}", f"{100 * fixed / real_slam:.3f}",
+                  f"{r['waiting']:.1f}")
+    return t
+
+
+def _stage_table(results: list[dict]) -> Table:
+    stages = sorted({s for r in results for s in r["stages"]})
+    st = Table(title="seconds per stage (summed over sequences): wall / CPU")
+    st.add_column("workers", justify="right")
+    for s in stages:
+        st.add_column(s, justify="right")
+    for r in results:
+        st.add_row(str(r["workers"]), *(f"{r['stages'].get(s, 0.0):.1f} / "
+                                        f"{r['stage_cpu'].get(s, 0.0):.1f}" for s in stages))
+    return st
 
 
 def main() -> None:
@@ -102,32 +178,10 @@ def main() -> None:
         for n in args.workers:
             console.print(f"running with {n} worker(s)…")
             results.append(run_once(manifest, tmp / f"out_w{n}", n))
-    base = results[0]["frames"] / results[0]["wall"]
-    t = Table(title=f"queue benchmark ({'small stand-in' if args.small else 'demo cohort'}, "
-                    f"{os.cpu_count()} CPUs)")
-    for col in ("workers", "load before", "wall s", "cores used", "SLAM frames", "frames/s",
-                "throughput ×", "SLAM s", "export s", "ledger s", "start-up s",
-                "overhead % of SLAM", "incl. start-up %"):
-        t.add_column(col, justify="right")
-    for r in results:
-        slam = r["stages"].get("slam", 0.0)
-        export = r["stages"].get("export", 0.0)
-        over = r["ledger"] + export
-        fps = r["frames"] / r["wall"]
-        t.add_row(str(r["workers"]), f"{r['load']:.1f}", f"{r['wall']:.1f}",
-                  f"{r['cpu'] / r['wall']:.2f}", str(r["frames"]), f"{fps:.2f}",
-                  f"{fps / base:.2f}", f"{slam:.1f}", f"{export:.1f}", f"{r['ledger']:.2f}",
-                  f"{r['startup']:.1f}", f"{100 * over / slam:.1f}",
-                  f"{100 * (over + r['startup']) / slam:.1f}")
-    console.print(t)
-    stages = sorted({s for r in results for s in r["stages"]})
-    st = Table(title="seconds per stage (summed over sequences)")
-    st.add_column("workers", justify="right")
-    for s in stages:
-        st.add_column(s, justify="right")
-    for r in results:
-        st.add_row(str(r["workers"]), *(f"{r['stages'].get(s, 0.0):.1f}" for s in stages))
-    console.print(st)
+    title = (f"queue benchmark ({'small stand-in' if args.small else 'demo cohort'}, "
+             f"{os.cpu_count()} CPUs)")
+    for table in (_main_table(results, title), _split_table(results), _stage_table(results)):
+        console.print(table)
 
 
 if __name__ == "__main__":

@@ -108,3 +108,31 @@ def test_partial_files_of_a_killed_attempt_are_swept(tmp_path):
         p.write_bytes(b"x")
     assert sorted(sweep_partial_files(tmp_path)) == sorted(junk)
     assert all(p.is_file() for p in keep) and not any(p.exists() for p in junk)
+
+
+@pytest.mark.slow
+def test_workers_report_their_cpu_time_first_use_loads_and_waiting(tmp_path):
+    """What the queue benchmark adds up: one sequence, two workers, so one worker holds every
+    job (stages run in order) and the other only waits, then both exit and say so; the export's
+    open3d load is reported once, on that job, apart from its CPU time."""
+    (seq,) = make_dataset(tmp_path / "data", 1, frames=6)
+    m = load_manifest(write_cohort(tmp_path, tmp_path / "data", [seq], extra={"retries": 0}))
+    events = []
+    (o,) = run_cohort(m, log=lambda s: None, on_event=events.append,
+                      options=RunOptions(workers=2, devices="cpu"))
+    assert o.ok, o.message
+    ready = [e for e in events if e.kind == "ready"]
+    exits = {e.worker: e.seconds for e in events if e.kind == "exit"}
+    ends = {e.stage: e for e in events if e.kind == "end"}
+    assert len(ready) == 2 and all(e.cpu_s > 0 for e in ready)
+    assert sorted(exits) == sorted(e.worker for e in ready)
+    assert set(ends) == {"ingest", "match", "slam", "export", "evaluate"}
+    (busy,) = {e.worker for e in ends.values()}  # a sequence's next stage goes to its worker
+    (idle,) = set(exits) - {busy}
+    jobs_s = sum(e.seconds for e in ends.values())
+    assert exits[idle] > 0.5 * jobs_s  # it waited while the other ran the sequence
+    assert exits[busy] < 0.5 * exits[idle]
+    assert ends["slam"].cpu_s > 0
+    assert [s for s, e in ends.items() if e.first_use_s > 0] == ["export"]
+    export = ends["export"]
+    assert 0 < export.first_use_cpu_s < export.cpu_s and export.first_use_s < export.seconds

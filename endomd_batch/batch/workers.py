@@ -23,6 +23,7 @@ from pathlib import Path
 
 from endomd_batch.batch.ledger import Ledger, WorkerId
 from endomd_batch.errors import ConfigError, EndoMDError
+from endomd_batch.export.open3d_core import load_times as open3d_load_times
 from endomd_batch.job.records import OutputRecord
 from endomd_batch.job.spec import STAGES, JobSpec
 from endomd_batch.job.stages import execute
@@ -40,10 +41,15 @@ class WorkerPlan:
 
 @dataclass(frozen=True)
 class Event:
-    """What the executors tell the display: kind = ready | start | progress | end | died | fatal.
+    """What the executors tell the display: kind = ready | start | progress | end | exit | died
+    | fatal.
 
-    `ledger_s`: the worker's time in ledger calls for this job (claim + record), for the
-    orchestration-overhead benchmark; on `ready`, `seconds` is the worker's start-up time."""
+    For the orchestration-overhead benchmark: `ledger_s`, the worker's time in ledger calls for
+    this job (claim + record); `cpu_s`, the worker process's CPU time in the job (on `ready`: its
+    CPU time since it started); `first_use_s` / `first_use_cpu_s`, the part of the job's time /
+    CPU time spent in a once-per-process load (open3d, at the first export), so the benchmark
+    can tell per-worker fixed costs from per-job ones. On `ready`, `seconds` is the worker's start-up time; on
+    `exit`, the time it waited for a job another worker held (nothing of its own was ready)."""
 
     kind: str
     seq_id: str | None = None
@@ -56,6 +62,9 @@ class Event:
     note: str | None = None
     worker: str | None = None
     ledger_s: float = 0.0
+    cpu_s: float = 0.0
+    first_use_s: float = 0.0
+    first_use_cpu_s: float = 0.0
 
 
 def usable_cores() -> int:
@@ -113,7 +122,8 @@ def set_thread_count(threads: int) -> None:
     cv2.setNumThreads(threads)
 
 
-def record_result(ledger, claim, wid, res, ledger_s: float = 0.0) -> Event:
+def record_result(ledger, claim, wid, res, ledger_s: float = 0.0, cpu_s: float = 0.0,
+                  first_use: tuple[float, float] = (0.0, 0.0)) -> Event:
     """Write a job's result to the ledger (failed → retry or fail); the `end` event for it."""
     t0 = time.perf_counter()
     if res.state == "failed":
@@ -126,7 +136,8 @@ def record_result(ledger, claim, wid, res, ledger_s: float = 0.0) -> Event:
                       res.config_hash, res.n_frames, res.note, outputs, res.repair)
     return Event("end", claim.seq_id, claim.stage, state=state, outcome=res.outcome,
                  seconds=res.seconds, note=res.note, worker=wid.name, done=res.n_frames or 0,
-                 ledger_s=ledger_s + time.perf_counter() - t0)
+                 ledger_s=ledger_s + time.perf_counter() - t0, cpu_s=cpu_s,
+                 first_use_s=first_use[0], first_use_cpu_s=first_use[1])
 
 
 def _watch(ledger_path: Path, wid, stale_after_s: float, heartbeat_s: float,
@@ -155,17 +166,21 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                                           stop), daemon=True).start()
     try:
         ledger = Ledger(path, stale_after_s)
-        events.put(Event("ready", seconds=time.time() - spawned_at, worker=wid.name))
-        last = None
+        events.put(Event("ready", seconds=time.time() - spawned_at, worker=wid.name,
+                         cpu_s=time.process_time()))
+        last, waited, wait_from = None, 0.0, None
         while True:
             t_claim = time.perf_counter()
             claim = ledger.claim(wid, seq_ids, prefer=last)
             t_claim = time.perf_counter() - t_claim
             if claim is None:
+                wait_from = wait_from or time.perf_counter()
                 if not ledger.has_open_jobs(seq_ids):
                     break
                 time.sleep(POLL_S)  # the next stage waits on a job another worker holds
                 continue
+            if wait_from is not None:
+                waited, wait_from = waited + time.perf_counter() - wait_from, None
             last = claim.seq_id
             events.put(Event("start", claim.seq_id, claim.stage, worker=wid.name))
 
@@ -173,8 +188,14 @@ def worker_main(ledger_path: str, seq_ids: list[str], plan: WorkerPlan, events,
                 events.put(Event("progress", _c.seq_id, _c.stage, done, total, worker=wid.name))
 
             spec = JobSpec.from_dict(claim.spec)
+            cpu0, loaded0 = time.process_time(), open3d_load_times()
             res = execute(spec, plan.device, claim.recorded, progress)
-            events.put(record_result(ledger, claim, wid, res, t_claim))
+            loaded = tuple(b - a for a, b in zip(loaded0, open3d_load_times()))
+            events.put(record_result(ledger, claim, wid, res, t_claim, time.process_time() - cpu0,
+                                     loaded))
+        if wait_from is not None:
+            waited += time.perf_counter() - wait_from
+        events.put(Event("exit", seconds=waited, worker=wid.name))
     except EndoMDError as exc:  # the ledger itself failed (disk full, unwritable): stop all
         events.put(Event("fatal", note=str(exc), worker=wid.name))
         raise SystemExit(4) from None
