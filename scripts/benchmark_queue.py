@@ -65,13 +65,12 @@ def small_manifest(tmp: Path, n: int, frames: int) -> Path:
 
 
 def _collect(events: list) -> dict:
-    """Sums over the workers' events: ledger time, start-up, first-use loads, waiting, and per
-    stage the jobs' wall and CPU seconds."""
-    c = {"ledger": 0.0, "startup": 0.0, "startup_cpu": 0.0, "first_use": 0.0,
-         "first_use_cpu": 0.0, "waiting": 0.0, "stage_cpu": {}}
+    """Sums over the workers' events: ledger time, start-up, first-use loads (CPU), waiting, and
+    per stage the jobs' CPU seconds (their wall seconds come from the ledger)."""
+    c = {"ledger": 0.0, "startup": 0.0, "startup_cpu": 0.0, "first_use_cpu": 0.0,
+         "waiting": 0.0, "stage_cpu": {}}
     for ev in events:
         c["ledger"] += ev.ledger_s
-        c["first_use"] += ev.first_use_s
         c["first_use_cpu"] += ev.first_use_cpu_s
         if ev.kind == "ready":
             c["startup"] += ev.seconds
