@@ -61,6 +61,7 @@ def test_an_open3d_already_imported_is_used_as_it_is():
     assert got["package"]
 
 
+@pytest.mark.slow
 def test_a_mesh_fused_through_either_module_has_the_same_bytes(tmp_path):
     """The same views fused and written through the compiled module alone and through the
     package (open3d imported first) give byte-identical mesh files."""
