@@ -7,9 +7,8 @@ image ("valid" filtering) and averaged — the convention of pytorch-msssim's `s
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 PSNR_MSE_FLOOR = 1e-10  # identical images: PSNR is reported as 100 dB, not infinity
 
@@ -24,33 +23,31 @@ def psnr(a: np.ndarray, b: np.ndarray, data_range: float = 1.0) -> float:
     return float(10.0 * np.log10(data_range**2 / mse))
 
 
-def gaussian_window(size: int, sigma: float) -> torch.Tensor:
+def gaussian_window(size: int, sigma: float) -> np.ndarray:
     """Normalised 1-D Gaussian of `size` taps (float64)."""
-    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2.0
-    g = torch.exp(-(x**2) / (2.0 * sigma**2))
+    x = np.arange(size, dtype=np.float64) - (size - 1) / 2.0
+    g = np.exp(-(x**2) / (2.0 * sigma**2))
     return g / g.sum()
 
 
 def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 1.0, window_px: int = 11,
          sigma_px: float = 1.5) -> float:
     """Mean SSIM of two (H, W) or (H, W, C) images; both sides must be ≥ window_px."""
-    ta = torch.as_tensor(np.asarray(a, np.float64))
-    tb = torch.as_tensor(np.asarray(b, np.float64))
-    if ta.shape != tb.shape:
-        raise ValueError(f"ssim of images of different shapes {tuple(ta.shape)} and {tuple(tb.shape)}")
-    if ta.ndim == 2:
-        ta, tb = ta[..., None], tb[..., None]
-    if min(ta.shape[:2]) < window_px:
-        raise ValueError(f"ssim needs images of at least {window_px} px, got {tuple(ta.shape[:2])}")
-    x = ta.permute(2, 0, 1)[None]  # (1, C, H, W)
-    y = tb.permute(2, 0, 1)[None]
-    c = x.shape[1]
+    x = np.asarray(a, np.float64)
+    y = np.asarray(b, np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"ssim of images of different shapes {x.shape} and {y.shape}")
+    if min(x.shape[:2]) < window_px:
+        raise ValueError(f"ssim needs images of at least {window_px} px, got {x.shape[:2]}")
     g = gaussian_window(window_px, sigma_px)
-    gx = g.view(1, 1, 1, -1).repeat(c, 1, 1, 1)
-    gy = g.view(1, 1, -1, 1).repeat(c, 1, 1, 1)
+    h = window_px // 2
 
-    def blur(t: torch.Tensor) -> torch.Tensor:
-        return F.conv2d(F.conv2d(t, gx, groups=c), gy, groups=c)
+    def blur(t: np.ndarray) -> np.ndarray:
+        # separable, per channel (OpenCV's float64 filter: ~10x torch's grouped conv2d here);
+        # the crop keeps the window positions fully inside the image, where the border rule
+        # never enters (a window of even size is cut like conv2d's "valid": h..h+H-size)
+        out = cv2.sepFilter2D(t, cv2.CV_64F, g, g, anchor=(h, h), borderType=cv2.BORDER_REFLECT)
+        return out[h:h + t.shape[0] - window_px + 1, h:h + t.shape[1] - window_px + 1]
 
     c1 = (0.01 * data_range) ** 2
     c2 = (0.03 * data_range) ** 2
