@@ -6,7 +6,7 @@ Generates a synthetic sequence at C3VD's native size once (cached under --data),
 same thread count ingest uses, and (b) the full ingest (decode + undistort + compress + write)
 to 675×540, each in a fresh process. With --baseline-src (a source tree of another commit, e.g.
 `git archive <commit> endomd_batch | tar -x -C /tmp/base`) that commit's ingest is timed in the
-same run, interleaved, and its store is compared with this tree's byte for byte. Prints a table
+same run, interleaved, and its store is compared with this tree's, dataset by dataset. Prints a table
 of frames/s (best of the repeats) and CPU time per frame (all threads; least of the repeats: on a
 shared machine the CPU figure is the steadier one); the target is ingest ≥ 0.7× bare decode.
 
@@ -76,23 +76,41 @@ def timed_ingest(src: Path, seq: Path, out: Path, width: int, height: int,
     return float(fps), float(cpu)
 
 
-def same_store(a: Path, b: Path) -> bool:
-    """Every dataset's raw chunks and values, and every attribute, equal."""
+def _raw_chunks_equal(da, db) -> bool:
+    for i in range(da.shape[0]):
+        off = (i,) + (0,) * (da.ndim - 1)
+        if da.id.read_direct_chunk(off) != db.id.read_direct_chunk(off):
+            return False
+    return True
+
+
+def store_differences(a: Path, b: Path) -> list[str]:
+    """How the store `a` differs from `b`, dataset by dataset and in its attributes (one line
+    each; a dataset equal to the last raw chunk says so)."""
     import hdf5plugin  # noqa: F401
 
+    out = []
     with h5py.File(a) as fa, h5py.File(b) as fb:
-        if set(fa) != set(fb) or dict(fa.attrs).keys() != dict(fb.attrs).keys():
-            return False
-        for k in fa:
-            da, db = fa[k], fb[k]
-            if da.shape != db.shape or not np.array_equal(da[()], db[()]):
-                return False
-            if da.chunks and da.ndim >= 3:
-                for i in range(da.shape[0]):
-                    off = (i,) + (0,) * (da.ndim - 1)
-                    if da.id.read_direct_chunk(off) != db.id.read_direct_chunk(off):
-                        return False
-        return all(np.array_equal(fa.attrs[k], fb.attrs[k]) for k in fa.attrs)
+        for k in sorted(set(fa) | set(fb)):
+            if k not in fa or k not in fb or fa[k].shape != fb[k].shape:
+                out.append(f"{k}: only in one store, or shapes differ")
+                continue
+            va, vb = fa[k][()], fb[k][()]
+            if np.array_equal(va, vb):
+                chunked = fa[k].chunks and fa[k].ndim >= 3
+                same_bytes = not chunked or _raw_chunks_equal(fa[k], fb[k])
+                out.append(f"{k}: identical" + ("" if same_bytes else " values, chunks differ"))
+                continue
+            n = np.count_nonzero(va != vb)
+            line = f"{k}: {n} of {va.size} values differ"
+            if va.dtype.kind == "f":
+                line += f", max |Δ| {np.abs(va.astype(float) - vb).max():.3g}"
+            out.append(line)
+        keys = set(fa.attrs) | set(fb.attrs)
+        differ = sorted(k for k in keys if k not in fa.attrs or k not in fb.attrs
+                        or not np.array_equal(fa.attrs[k], fb.attrs[k]))
+        out.append("attributes: " + (f"differ: {', '.join(differ)}" if differ else "identical"))
+    return out
 
 
 def main() -> None:
@@ -141,8 +159,8 @@ def main() -> None:
                 keep(key, timed_ingest(src, seq, Path(tmp) / f"{key}.h5", args.width,
                                        args.height, workers))
         size_mb = (Path(tmp) / "this tree.h5").stat().st_size / 1e6
-        identical = (same_store(Path(tmp) / "this tree.h5", Path(tmp) / "baseline.h5")
-                     if "baseline" in trees else None)
+        differences = (store_differences(Path(tmp) / "this tree.h5", Path(tmp) / "baseline.h5")
+                       if "baseline" in trees else None)
     t = Table(title=f"ingest 1350x1080 → {args.width}x{args.height}, {len(pairs)} frames, "
                     f"{workers} threads (best of {args.repeats})")
     for c in ("measure", "frames/s", "× bare decode (same threads)", "CPU ms/frame",
@@ -159,9 +177,10 @@ def main() -> None:
                   f"{ms[key]:.1f}", f"{ms['bareN'] / ms[key]:.2f}")
     Console(width=200).print(t)
     print(f"store size: {size_mb:.1f} MB ({size_mb / len(pairs):.2f} MB/frame)")
-    if identical is not None:
-        print(f"stores of this tree and the baseline identical (datasets, raw chunks, attributes): "
-              f"{'yes' if identical else 'NO'}")
+    if differences is not None:
+        print("this tree's store against the baseline's:")
+        for line in differences:
+            print(f"  {line}")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,36 @@ def test_ingest_writes_a_store_whose_geometry_matches_the_scene(tmp_path):
         assert a["ingest_params"]["settings"]["width_px"] == 60
 
 
+def test_content_hash_is_the_recorded_method_over_the_source_files(tmp_path):
+    """input_content_hash (which the store hash and every later stage's skip test follow) is
+    blake2b-256 of the intrinsics, the pose file and each frame's xxh3-128 file digests, as its
+    recorded method says; a change of one byte of one frame's depth changes it."""
+    import hashlib
+
+    import xxhash
+
+    seq = write_plane_sequence(tmp_path / "root", n=3)
+    files = discover_sequence(seq)
+    h = hashlib.blake2b(digest_size=32)
+    h.update((seq.parent / "camera_intrinsics.txt").read_bytes())
+    h.update(files.pose_path.read_bytes())
+    for i in files.frame_ids:
+        h.update(xxhash.xxh3_128_digest(files.rgb[i].read_bytes()))
+        h.update(xxhash.xxh3_128_digest(files.depth[i].read_bytes()))
+    ingest_sequence(seq, tmp_path / "s.h5", SMALL)
+    with FrameStore(tmp_path / "s.h5") as s:
+        a = s.attrs
+    assert a["input_content_hash"] == h.hexdigest()
+    method = a["input_content_hash_method"]
+    assert "xxh3-128" in method and "blake2b-256" in method
+    code = cv2.imread(str(files.depth[1]), cv2.IMREAD_UNCHANGED)
+    code[10, 10] += 1
+    cv2.imwrite(str(files.depth[1]), code)
+    ingest_sequence(seq, tmp_path / "s.h5", SMALL)
+    with FrameStore(tmp_path / "s.h5") as s:
+        assert s.attrs["input_content_hash"] != a["input_content_hash"]
+
+
 def test_second_ingest_is_skipped_until_input_or_parameters_change(tmp_path):
     seq = write_plane_sequence(tmp_path / "root", n=4)
     out = tmp_path / "s.h5"

@@ -57,8 +57,9 @@ def test_depth_remap_does_not_blend_across_edges():
     intr = C3VDV2_INTRINSICS.scaled(160, 128)
     pin = fit_pinhole(intr, 80, 64)
     t = build_remap(intr, pin)
-    depth = np.full((128, 160), 20.0, np.float32)
-    depth[:, 80:] = 60.0  # a depth step
-    out, ok = remap_depth(depth, t, edge_rel_tol=0.02)
-    vals = np.unique(np.round(out[ok], 4))
-    assert set(vals) <= {20.0, 60.0}  # no in-between values at the step
+    code = np.full((128, 160), 13107, np.uint16)  # 20 mm at 100/65535 mm per code
+    code[:, 80:] = 39321  # a depth step to 60 mm
+    out, ok = remap_depth(code, t, edge_rel_tol=0.02, mm_per_code=100 / 65535)
+    assert ok.all()
+    vals = np.unique(np.round(out[ok], 3))
+    assert set(vals) == {20.0, 60.0}  # no in-between values at the step

@@ -235,14 +235,21 @@ def decode_depth_raw(data: bytes, path: Path) -> np.ndarray:
     return img
 
 
+# C3VD depth codes (doc §3): z_mm = code / 65535 · 100; 0 = no surface hit or corner mask,
+# 65535 = clipped at the range's far end; both are invalid
+DEPTH_CODE_CLIPPED = 65535
+
+
+def depth_mm_per_code(depth_max_mm: float = 100.0) -> float:
+    """The depth code's scale: mm per unit (the codes' range 0…65535 spans 0…depth_max_mm)."""
+    return depth_max_mm / float(DEPTH_CODE_CLIPPED)
+
+
 def depth_code_to_mm(code: np.ndarray, depth_max_mm: float = 100.0) -> np.ndarray:
     """C3VD depth code → z in mm (float32), 0 where invalid: a depth is valid iff it is > 0.
 
     z_mm = code / 65535 · 100; code 0 (no hit, corner mask) and 65535 (clipped) are invalid.
     """
-    scale = np.float32(depth_max_mm / 65535.0)
-    z = np.multiply(code, scale, dtype=np.float32)
-    # code 65535 → 0 in one pass: every smaller code maps below the midpoint of the top two
-    top = (float(np.float32(65534) * scale) + float(np.float32(65535) * scale)) / 2
-    cv2.threshold(z, top, 0.0, cv2.THRESH_TOZERO_INV, dst=z)
+    z = np.multiply(code, np.float32(depth_mm_per_code(depth_max_mm)), dtype=np.float32)
+    z[code == DEPTH_CODE_CLIPPED] = 0.0
     return z

@@ -8,8 +8,8 @@ Layout (schema version 1):
   /frame_index  int64   (N,)          original frame index in the source sequence
   /poses_gt     float64 (N, 4, 4)     camera-to-world in mm (only when the source has poses)
   attrs: schema_version, sequence_id, source_path, source_layout, tags (JSON list),
-         input_fingerprint, input_content_hash, ingest_params (JSON), width, height, n_frames,
-         endomd_batch_version
+         input_fingerprint, input_content_hash, input_content_hash_method (how it is made),
+         ingest_params (JSON), width, height, n_frames, endomd_batch_version
 """
 
 from __future__ import annotations

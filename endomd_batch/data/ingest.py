@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import h5py
 import numpy as np
+import xxhash
 
 from endomd_batch.atomic import atomic_path
 from endomd_batch.data import c3vd
@@ -194,9 +195,16 @@ def _ingest_params(settings: IngestSettings, frames: FrameRange | None,
     }
 
 
+# how `input_content_hash` is made (recorded in the store). The frames' files are hashed with
+# xxh3-128 (non-cryptographic, ~20× faster than blake2b: it tells changed inputs apart, it is
+# no defence against crafted ones); this name changed with it, and so did every store's hash
+CONTENT_HASH_METHOD = ("blake2b-256 of the intrinsics file, the pose file and, per frame, the "
+                       "xxh3-128 digests of its RGB and depth files")
+
+
 def _source_hash(intr_path: Path, pose_path: Path | None):
     """The content hash of the sources, begun with the intrinsics and the pose file (the frames'
-    files follow as they are written)."""
+    files' digests follow as they are written): CONTENT_HASH_METHOD."""
     content = hashlib.blake2b(digest_size=32)
     content.update(intr_path.read_bytes())
     if pose_path is not None:
@@ -245,9 +253,8 @@ def ingest_sequence(
         try:
             geom = _write_frames(files, ids, intr_native, intr_path, settings, writer, content,
                                  progress)
-            pinhole = geom.tables.pinhole
             writer.finish(
-                K=pinhole.matrix,
+                K=geom.tables.pinhole.matrix,
                 frame_index=np.asarray(ids),
                 poses=None if poses_all is None else poses_all[ids],
                 attrs={
@@ -257,6 +264,7 @@ def ingest_sequence(
                     "tags": list(tags),
                     "input_fingerprint": fingerprint,
                     "input_content_hash": content.hexdigest(),
+                    "input_content_hash_method": CONTENT_HASH_METHOD,
                     "ingest_params": params,
                     "source_size": list(geom.source_size),
                 },
@@ -345,9 +353,8 @@ def _decode(files: c3vd.SequenceFiles, i: int) -> _Decoded:
     dep_b = c3vd.read_bytes(depth_path)
     bgr = c3vd.decode_bgr(rgb_b, rgb_path)
     code = c3vd.decode_depth_raw(dep_b, depth_path)
-    return _Decoded(rgb_path, depth_path, bgr, code,
-                    hashlib.blake2b(rgb_b, digest_size=16).digest(),
-                    hashlib.blake2b(dep_b, digest_size=16).digest())
+    return _Decoded(rgb_path, depth_path, bgr, code, xxhash.xxh3_128_digest(rgb_b),
+                    xxhash.xxh3_128_digest(dep_b))
 
 
 def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: Path,
@@ -377,7 +384,7 @@ def _finish_frame(d: _Decoded, geom: _Geometry, settings: IngestSettings,
                   writer: FrameStoreWriter) -> tuple[bytes, ...]:
     """Undistort one decoded frame and compress its chunks."""
     _check_size(d, geom.source_size)
-    z = c3vd.depth_code_to_mm(d.code, settings.depth_max_mm)
     rgb_out = cv2.cvtColor(remap_rgb(d.bgr, geom.tables), cv2.COLOR_BGR2RGB)
-    depth_out, valid_out = remap_depth(z, geom.tables, settings.depth_edge_rel_tol)
+    depth_out, valid_out = remap_depth(d.code, geom.tables, settings.depth_edge_rel_tol,
+                                       c3vd.depth_mm_per_code(settings.depth_max_mm))
     return writer.encode(rgb_out, depth_out, valid_out)

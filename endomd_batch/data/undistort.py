@@ -8,11 +8,12 @@ the scope's black corner mask).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
+from endomd_batch.data.c3vd import DEPTH_CODE_CLIPPED
 from endomd_batch.data.omni import OmniIntrinsics, project
 from endomd_batch.errors import InputError
 from endomd_batch.geometry import pinhole as pinhole_model
@@ -93,15 +94,49 @@ class RemapTables:
     rgb_prescale: float  # source RGB is reduced by this (pyrDown, a power of 2) before the remap
     rgb_map_x: np.ndarray  # float32 (H, W): coordinates in the pre-scaled source
     rgb_map_y: np.ndarray
-    depth_map_x: np.ndarray  # float32 (H, W): source coordinates (bilinear sampling)
-    depth_map_y: np.ndarray
     # int16 (4·H, W, 2) source (x, y) of each target pixel's 2×2 block: the floor neighbour,
-    # then +x, +y, +xy (clipped to the last row/column, as a replicated border); and whether
-    # the block may be used (floor neighbour inside the source, target pixel `inside`)
+    # then +x, +y, +xy (clipped to the last row/column, as a replicated border); (-1, -1), which
+    # reads as code 0 (invalid), where the target pixel is not `inside`
     depth_block_xy: np.ndarray
-    depth_block_ok: np.ndarray  # bool (H, W)
-    depth_round_xy: np.ndarray  # int16 (H, W, 2): nearest source sample, -1 outside / not inside
+    depth_weights: np.ndarray  # float32 (4, H, W): the block members' bilinear weights
+    # intp (H, W): index into the flattened (4, H, W) block of the member nearest the source
+    # position (np.rint's choice)
+    depth_nearest: np.ndarray
     inside: np.ndarray  # bool (H, W): target pixels whose source lies in the valid region
+
+
+def _mirrored(quadrant: np.ndarray, n_left: int, n_top: int, negate_x: bool, negate_y: bool):
+    """The full grid from its bottom-right quadrant: column W−1−u mirrors column u, row H−1−v
+    row v; a mirrored value is negated where told."""
+    top = quadrant[::-1][:n_top]
+    right = np.concatenate([-top if negate_y else top, quadrant])
+    left = right[:, ::-1][:, :n_left]
+    return np.concatenate([-left if negate_x else left, right], axis=1)
+
+
+def _source_grid(omni: OmniIntrinsics, pin: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Source coordinates (su, sv) and validity of every target pixel.
+
+    For a centred pinhole (fit_pinhole's), pixel (W−1−u, v)'s ray is pixel (u, v)'s with x
+    negated (exactly: u − cx negates exactly), and the omni projection is radial until its
+    stretch and centre: one quadrant is projected with the stretch and centre left out, mirrored,
+    and then stretched as `omni.project` does, to the same bits as projecting every pixel at a
+    quarter of the work (build_remap is a fixed cost of every sequence).
+    """
+    W, H = pin.width, pin.height
+    if (pin.cx, pin.cy) != ((W - 1) / 2.0, (H - 1) / 2.0):
+        u, v = _target_pixels(W, H, border_only=False)
+        return _source_coords(omni, pin, u, v)
+    u0, v0 = W // 2, H // 2  # the first column (row) at or right of (below) the centre
+    vv, uu = np.meshgrid(np.arange(v0, H, dtype=np.float64), np.arange(u0, W, dtype=np.float64),
+                         indexing="ij")
+    radial = replace(omni, cx=0.0, cy=0.0, c=1.0, d=0.0, e=0.0)  # project then returns q
+    qx, qy, ok = _source_coords(radial, pin, uu, vv)
+    qx = _mirrored(qx, u0, v0, negate_x=True, negate_y=False)
+    qy = _mirrored(qy, u0, v0, negate_x=False, negate_y=True)
+    ok = _mirrored(ok, u0, v0, negate_x=False, negate_y=False)
+    A = omni.stretch
+    return A[0, 0] * qx + A[0, 1] * qy + omni.cx, A[1, 0] * qx + A[1, 1] * qy + omni.cy, ok
 
 
 def build_remap(
@@ -109,11 +144,8 @@ def build_remap(
     pinhole: Camera,
     valid_src: np.ndarray | None = None,
 ) -> RemapTables:
-    u, v = _target_pixels(pinhole.width, pinhole.height, border_only=False)
-    su, sv, ok = _source_coords(omni, pinhole, u, v)
+    su, sv, ok = _source_grid(omni, pinhole)
     inside = _inside(omni, su, sv, ok, valid_src, margin=0.0)
-    su = np.where(ok, su, -1.0)
-    sv = np.where(ok, sv, -1.0)
     # Halve the source (Gaussian pyramid) while it stays at least as dense as the target near
     # the centre, where the omni image is sampled most densely: the low-pass removes the
     # aliasing a plain bilinear remap of a 2–3× larger image would have, and is cheap.
@@ -123,27 +155,38 @@ def build_remap(
     # the valid region sample far outside the image, so the remap's border value (0) blanks them
     map_x = np.where(inside, su * prescale, -16.0).astype(np.float32)
     map_y = np.where(inside, sv * prescale, -16.0).astype(np.float32)
-    W, H = omni.width, omni.height
-    fx = np.clip(np.floor(su), -1, W - 1).astype(np.int16)
-    fy = np.clip(np.floor(sv), -1, H - 1).astype(np.int16)
-    x1 = np.minimum(fx + 1, W - 1).astype(np.int16)
-    y1 = np.minimum(fy + 1, H - 1).astype(np.int16)
-    block = np.concatenate([np.stack(c, axis=-1) for c in ((fx, fy), (x1, fy), (fx, y1), (x1, y1))])
-    rx = np.where(inside, np.clip(np.rint(su), -1, W - 1), -1).astype(np.int16)
-    ry = np.where(inside, np.clip(np.rint(sv), -1, H - 1), -1).astype(np.int16)
+    block, weights, nearest = _depth_tables(su, sv, inside, omni.width, omni.height)
     return RemapTables(
         pinhole=pinhole,
-        source_size=(W, H),
+        source_size=(omni.width, omni.height),
         rgb_prescale=prescale,
         rgb_map_x=map_x,
         rgb_map_y=map_y,
-        depth_map_x=su.astype(np.float32),
-        depth_map_y=sv.astype(np.float32),
-        depth_block_xy=np.ascontiguousarray(block),
-        depth_block_ok=(fx >= 0) & (fy >= 0) & inside,
-        depth_round_xy=np.stack([rx, ry], axis=-1),
+        depth_block_xy=block,
+        depth_weights=weights,
+        depth_nearest=nearest,
         inside=inside,
     )
+
+
+def _depth_tables(su: np.ndarray, sv: np.ndarray, inside: np.ndarray, width: int, height: int):
+    """The 2×2 source block of every target pixel, its bilinear weights and its nearest member.
+
+    An `inside` pixel's source lies in [0, W−1]×[0, H−1], so its floor neighbour is in the image.
+    """
+    su = np.where(inside, su, 0.0)
+    sv = np.where(inside, sv, 0.0)
+    fx, fy = np.floor(su), np.floor(sv)
+    ax, ay = su - fx, sv - fy
+    x0 = np.where(inside, fx, -1).astype(np.int16)
+    y0 = np.where(inside, fy, -1).astype(np.int16)
+    x1 = np.where(inside, np.minimum(fx + 1, width - 1), -1).astype(np.int16)
+    y1 = np.where(inside, np.minimum(fy + 1, height - 1), -1).astype(np.int16)
+    block = np.concatenate([np.stack(c, axis=-1) for c in ((x0, y0), (x1, y0), (x0, y1), (x1, y1))])
+    weights = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay])
+    member = (np.rint(su) > fx).astype(np.intp) + 2 * (np.rint(sv) > fy)
+    nearest = member * su.size + np.arange(su.size).reshape(su.shape)
+    return np.ascontiguousarray(block), weights.astype(np.float32), nearest
 
 
 def remap_rgb(rgb: np.ndarray, tables: RemapTables) -> np.ndarray:
@@ -158,34 +201,33 @@ def remap_rgb(rgb: np.ndarray, tables: RemapTables) -> np.ndarray:
     )
 
 
-def remap_depth(
-    z_mm: np.ndarray, tables: RemapTables, edge_rel_tol: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Undistort z-depth (float32 mm, 0 where invalid) without blending across depth edges.
+def remap_depth(code: np.ndarray, tables: RemapTables, edge_rel_tol: float,
+                mm_per_code: float) -> tuple[np.ndarray, np.ndarray]:
+    """Undistort a C3VD depth code image (uint16; 0 and 65535 invalid, z = code · mm_per_code)
+    to z-depth in mm (float32, 0 where invalid) and its validity, without blending across
+    depth edges.
 
     Where all 4 source neighbours are valid and agree within `edge_rel_tol` (relative to the
-    smallest), bilinear interpolation; otherwise the nearest sample if it is valid; else
-    invalid. Everything is sampled at the target's resolution: one nearest-neighbour gather of
-    every target pixel's 2×2 source block gives the block's minimum, maximum and validity (a
-    valid depth is > 0), a second the nearest sample; the bilinear value is cv2.remap's
-    (OpenCV's 1/32-px weights). No full-resolution image is made besides `z_mm` itself.
+    smallest), bilinear interpolation with exact weights (the tables'; cv2.remap would round
+    them to 1/32 px); otherwise the nearest sample if it is valid; else invalid. The scale is
+    linear, so the tests run on the codes. Everything is done at the target's resolution from
+    one nearest-neighbour gather of every target pixel's 2×2 block; no full-resolution image is
+    made.
     """
     t = tables
     h, w = t.inside.shape
-
-    def at(xy: np.ndarray) -> np.ndarray:
-        return cv2.remap(z_mm, xy, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
-
-    b = at(t.depth_block_xy).reshape(4, h, w)
-    lo = np.minimum(np.minimum(b[0], b[1]), np.minimum(b[2], b[3]))
-    hi = np.maximum(np.maximum(b[0], b[1]), np.maximum(b[2], b[3]))
-    smooth = t.depth_block_ok & (lo > 0) & ((hi - lo) <= np.float32(edge_rel_tol) * lo)
-    bilinear = cv2.remap(z_mm, t.depth_map_x, t.depth_map_y, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    nearest = at(t.depth_round_xy)  # 0 where invalid or not `inside`
-    ok = smooth | (nearest > 0)
-    return np.where(smooth, bilinear, nearest), ok
+    b = cv2.remap(code, t.depth_block_xy, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=0).reshape(4, h, w)
+    lo = np.minimum.reduce(b, axis=0)
+    hi = np.maximum.reduce(b, axis=0)
+    # (hi − lo) ≤ tol·lo as hi ≤ (1 + tol)·lo: one product fewer
+    smooth = (lo > 0) & (hi < DEPTH_CODE_CLIPPED) & (hi <= lo * np.float32(1.0 + edge_rel_tol))
+    bilinear = np.einsum("kij,kij->ij", b, t.depth_weights)
+    nearest = np.take(b.reshape(-1), t.depth_nearest)
+    near_ok = (nearest > 0) & (nearest < DEPTH_CODE_CLIPPED)
+    out = np.where(smooth, bilinear, np.where(near_ok, nearest, np.float32(0.0)))
+    out *= np.float32(mm_per_code)
+    return out, smooth | near_ok
 
 
 def corner_mask(rgb_samples: list[np.ndarray], threshold: int) -> np.ndarray:
