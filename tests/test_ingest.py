@@ -1,11 +1,14 @@
+import hashlib
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import h5py
 import numpy as np
 import pytest
+import xxhash
 from seqfactory import PLANE_SLOPE, PLANE_Z0_MM, STEP_MM, write_plane_sequence
 
 from endomd_batch.config import IngestSettings
@@ -46,11 +49,7 @@ def test_ingest_writes_a_store_whose_geometry_matches_the_scene(tmp_path):
 def test_content_hash_is_the_recorded_method_over_the_source_files(tmp_path):
     """input_content_hash (which the store hash and every later stage's skip test follow) is
     blake2b-256 of the intrinsics, the pose file and each frame's xxh3-128 file digests, as its
-    recorded method says; a change of one byte of one frame's depth changes it."""
-    import hashlib
-
-    import xxhash
-
+    recorded method says; one code of one depth pixel changes it."""
     seq = write_plane_sequence(tmp_path / "root", n=3)
     files = discover_sequence(seq)
     h = hashlib.blake2b(digest_size=32)
