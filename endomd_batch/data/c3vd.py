@@ -218,9 +218,18 @@ def decode_bgr(data: bytes, path: Path) -> np.ndarray:
     return img
 
 
+# OpenCV ≥ 4.10 decodes straight to RGB (libpng then skips the channel swap it does for BGR)
+_IMREAD_COLOR_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
 def decode_rgb(data: bytes, path: Path) -> np.ndarray:
     """PNG bytes → (H, W, 3) uint8 RGB."""
-    return cv2.cvtColor(decode_bgr(data, path), cv2.COLOR_BGR2RGB)
+    if _IMREAD_COLOR_RGB is None:
+        return cv2.cvtColor(decode_bgr(data, path), cv2.COLOR_BGR2RGB)
+    img = imdecode(data, _IMREAD_COLOR_RGB)
+    if img is None:
+        raise InputError("corrupt or unreadable image", path)
+    return img
 
 
 def decode_depth_raw(data: bytes, path: Path) -> np.ndarray:

@@ -19,7 +19,6 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import h5py
 import numpy as np
 import xxhash
@@ -335,7 +334,7 @@ class _Decoded:
 
     rgb_path: Path
     depth_path: Path
-    bgr: np.ndarray  # (H, W, 3) uint8, OpenCV's channel order (the remap is per channel)
+    rgb: np.ndarray  # (H, W, 3) uint8
     code: np.ndarray  # (H, W) uint16 raw depth code
     rgb_hash: bytes
     depth_hash: bytes
@@ -351,20 +350,20 @@ def _decode(files: c3vd.SequenceFiles, i: int) -> _Decoded:
     rgb_path, depth_path = files.rgb[i], files.depth[i]
     rgb_b = c3vd.read_bytes(rgb_path)
     dep_b = c3vd.read_bytes(depth_path)
-    bgr = c3vd.decode_bgr(rgb_b, rgb_path)
+    rgb = c3vd.decode_rgb(rgb_b, rgb_path)
     code = c3vd.decode_depth_raw(dep_b, depth_path)
-    return _Decoded(rgb_path, depth_path, bgr, code, xxhash.xxh3_128_digest(rgb_b),
+    return _Decoded(rgb_path, depth_path, rgb, code, xxhash.xxh3_128_digest(rgb_b),
                     xxhash.xxh3_128_digest(dep_b))
 
 
 def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: Path,
               settings: IngestSettings) -> _Geometry:
     """Corner mask, pinhole and remap tables from the sampled frames (the first sets the size)."""
-    src_h, src_w = samples[0].bgr.shape[:2]
+    src_h, src_w = samples[0].rgb.shape[:2]
     for d in samples:
         _check_size(d, (src_w, src_h))
     intr = _match_intrinsics(intr_native, src_w, src_h, intr_path)
-    valid_src = corner_mask([d.bgr for d in samples], settings.fov_mask_threshold)
+    valid_src = corner_mask([d.rgb for d in samples], settings.fov_mask_threshold)
     pinhole = fit_pinhole(intr, settings.width_px, settings.height_px, valid_src,
                           settings.fov_margin_px)
     return _Geometry((src_w, src_h), build_remap(intr, pinhole, valid_src))
@@ -372,7 +371,7 @@ def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: P
 
 def _check_size(d: _Decoded, size: tuple[int, int]) -> None:
     """The RGB frame has the sequence's size (`size`: the first frame's), its depth the same."""
-    h, w = d.bgr.shape[:2]
+    h, w = d.rgb.shape[:2]
     if (w, h) != size:
         raise InputError(f"frame size {w}x{h} differs from {size[0]}x{size[1]}", d.rgb_path)
     if d.code.shape != (h, w):
@@ -384,7 +383,7 @@ def _finish_frame(d: _Decoded, geom: _Geometry, settings: IngestSettings,
                   writer: FrameStoreWriter) -> tuple[bytes, ...]:
     """Undistort one decoded frame and compress its chunks."""
     _check_size(d, geom.source_size)
-    rgb_out = cv2.cvtColor(remap_rgb(d.bgr, geom.tables), cv2.COLOR_BGR2RGB)
+    rgb_out = remap_rgb(d.rgb, geom.tables)
     depth_out, valid_out = remap_depth(d.code, geom.tables, settings.depth_edge_rel_tol,
                                        c3vd.depth_mm_per_code(settings.depth_max_mm))
     return writer.encode(rgb_out, depth_out, valid_out)

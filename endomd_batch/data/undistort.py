@@ -177,16 +177,18 @@ def _depth_tables(su: np.ndarray, sv: np.ndarray, inside: np.ndarray, width: int
     su = np.where(inside, su, 0.0)
     sv = np.where(inside, sv, 0.0)
     fx, fy = np.floor(su), np.floor(sv)
-    ax, ay = su - fx, sv - fy
-    x0 = np.where(inside, fx, -1).astype(np.int16)
-    y0 = np.where(inside, fy, -1).astype(np.int16)
-    x1 = np.where(inside, np.minimum(fx + 1, width - 1), -1).astype(np.int16)
-    y1 = np.where(inside, np.minimum(fy + 1, height - 1), -1).astype(np.int16)
-    block = np.concatenate([np.stack(c, axis=-1) for c in ((x0, y0), (x1, y0), (x0, y1), (x1, y1))])
-    weights = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay])
+    ax, ay = (su - fx).astype(np.float32), (sv - fy).astype(np.float32)
+    x0, y0 = fx.astype(np.int16), fy.astype(np.int16)
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    block = np.empty((4,) + su.shape + (2,), np.int16)
+    for k, (x, y) in enumerate(((x0, y0), (x1, y0), (x0, y1), (x1, y1))):
+        block[k, ..., 0], block[k, ..., 1] = x, y
+    block[:, ~inside] = -1
+    bx, by = 1 - ax, 1 - ay
+    weights = np.stack([bx * by, ax * by, bx * ay, ax * ay])
     member = (np.rint(su) > fx).astype(np.intp) + 2 * (np.rint(sv) > fy)
     nearest = member * su.size + np.arange(su.size).reshape(su.shape)
-    return np.ascontiguousarray(block), weights.astype(np.float32), nearest
+    return block.reshape(-1, su.shape[1], 2), weights, nearest
 
 
 def remap_rgb(rgb: np.ndarray, tables: RemapTables) -> np.ndarray:
@@ -236,10 +238,14 @@ def corner_mask(rgb_samples: list[np.ndarray], threshold: int) -> np.ndarray:
     The scope's octagonal black corners stay black in every frame; morphological closing fills
     dark specks inside the view (dark lumen) so only the border region is excluded.
     """
-    peak = np.zeros(rgb_samples[0].shape[:2], np.uint8)
-    for img in rgb_samples:
-        for channel in cv2.split(img):  # img.max(axis=2) is ~30× slower
-            cv2.max(peak, channel, dst=peak)
+    # the brightest of the frames per channel, then of the channels (img.max(axis=2) is ~30×
+    # slower than splitting the channels once)
+    frames_peak = rgb_samples[0].copy()
+    for img in rgb_samples[1:]:
+        cv2.max(frames_peak, img, dst=frames_peak)
+    peak = np.zeros(frames_peak.shape[:2], np.uint8)
+    for channel in cv2.split(frames_peak):
+        cv2.max(peak, channel, dst=peak)
     mask = (peak > threshold).astype(np.uint8)
     # keep the connected region containing the centre, filled
     n, labels = cv2.connectedComponents(mask)
