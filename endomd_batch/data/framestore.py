@@ -1,7 +1,8 @@
 """HDF5 frame store: one file per sequence, written once by ingest, read-only afterwards.
 
 Layout (schema version 1):
-  /rgb          uint8   (N, H, W, 3)  one chunk per frame, LZ4 (or gzip / none)
+  /rgb          uint8   (N, H, W, 3)  one chunk per frame, LZ4 filter (chunks stored in its
+                                      layout uncompressed: RGB_LZ4_PAYS), or gzip / none
   /depth        float32 (N, H, W)     z-depth in mm, 0 where invalid; chunk per frame, shuffle+LZ4
   /valid        uint8   (N, H, W)     1 where depth is valid
   /K            float64 (3, 3)        pinhole intrinsics at (W, H); pixel centres at integers
@@ -29,6 +30,13 @@ from endomd_batch.errors import InputError
 
 SCHEMA_VERSION = 1
 
+# LZ4 saves little on camera images for the largest encoding cost of a frame: 18 % of the RGB
+# bytes of the synthetic C3VD-sized frames (real frames, with sensor noise, are unlikely to do
+# better; none were at hand to measure) for 2.1 ms of CPU at 675×540, as much as undistorting the
+# frame's RGB. So with LZ4, RGB chunks are stored in the filter's layout uncompressed; depth
+# (shuffled) and validity compress well.
+RGB_LZ4_PAYS = False
+
 
 @dataclass(frozen=True)
 class Frame:
@@ -41,17 +49,20 @@ class Frame:
     valid: np.ndarray  # (H, W) bool
 
 
-def encode_chunk(arr: np.ndarray, compression: str, level: int, shuffle: bool) -> bytes:
+def encode_chunk(arr: np.ndarray, compression: str, level: int, shuffle: bool,
+                 lz4_stored: bool = False) -> bytes:
     """Bytes of one chunk exactly as HDF5's filter pipeline (shuffle → lz4 | deflate) stores them.
 
     Doing this in worker threads (lz4 and zlib release the GIL) and writing with
-    write_direct_chunk keeps compression off the single writing thread.
+    write_direct_chunk keeps compression off the single writing thread. `lz4_stored`: an LZ4
+    chunk in the filter's layout but not compressed (the filter reads it back as a block that
+    did not shrink).
     """
     raw = np.ascontiguousarray(arr)
     if shuffle and raw.itemsize > 1 and compression != "none":
-        data = raw.view(np.uint8).reshape(-1, raw.itemsize).T.tobytes()
+        data = memoryview(raw.view(np.uint8).reshape(-1, raw.itemsize).T.tobytes())
     else:
-        data = raw.tobytes()
+        data = memoryview(raw).cast("B")
     if compression == "gzip":
         return zlib.compress(data, level)
     if compression == "lz4":
@@ -59,11 +70,11 @@ def encode_chunk(arr: np.ndarray, compression: str, level: int, shuffle: bool) -
 
         # HDF5 LZ4 filter (32004) layout: total size (u64 BE), block size (u32 BE), then per
         # block its compressed size (u32 BE) and bytes; a block that does not shrink is stored raw
-        comp = lz4.block.compress(data, store_size=False)
+        comp = data if lz4_stored else lz4.block.compress(data, store_size=False)
         if len(comp) >= len(data):
             comp = data
-        return struct.pack(">QII", len(data), len(data), len(comp)) + comp
-    return data
+        return b"".join((struct.pack(">QII", len(data), len(data), len(comp)), comp))
+    return data.tobytes()
 
 
 def _filters(compression: str, level: int) -> dict:
@@ -100,7 +111,7 @@ class FrameStoreWriter:
     def encode(self, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> tuple[bytes, ...]:
         c, lv = self.compression, self.level
         return (
-            encode_chunk(rgb, c, lv, False),
+            encode_chunk(rgb, c, lv, False, lz4_stored=not RGB_LZ4_PAYS),
             encode_chunk(depth.astype(np.float32, copy=False), c, lv, True),
             encode_chunk(valid.view(np.uint8) if valid.dtype == bool else valid.astype(np.uint8),
                          c, lv, False),
