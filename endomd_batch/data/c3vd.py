@@ -6,6 +6,7 @@ Layouts, encodings and conventions: ../shared/docs/c3vdv2-format.md §2–4.
 from __future__ import annotations
 
 import re
+import struct
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -232,8 +233,62 @@ def decode_rgb(data: bytes, path: Path) -> np.ndarray:
     return img
 
 
+# TIFF 6.0 tags. A plain C3VD depth file (TinyTIFFWriter's) is uncompressed 16-bit unsigned grey,
+# black is zero, in one strip: BitsPerSample 16 and Photometric 1 are present, and Compression,
+# Orientation, SamplesPerPixel, PlanarConfiguration, Predictor and SampleFormat are 1 or absent
+# (their baseline default, 1)
+_PLAIN_REQUIRED = {258: 16, 262: 1}
+_PLAIN_ONE_OR_ABSENT = (259, 274, 277, 284, 317, 339)
+_TIFF_WIDTH, _TIFF_HEIGHT, _TIFF_STRIP_OFFSETS, _TIFF_STRIP_BYTES = 256, 257, 273, 279
+_TIFF_TILES = (322, 323, 324, 325)
+_TIFF_SHORT, _TIFF_LONG = 3, 4
+
+
+def _tiff_tags(data: bytes) -> tuple[str, dict[int, int | None]] | None:
+    """Byte order and first-IFD tags of a TIFF (a tag holding more than one value: None)."""
+    order = {b"II": "<", b"MM": ">"}.get(data[:2])
+    if order is None or len(data) < 8:
+        return None
+    magic, ifd = struct.unpack_from(order + "HI", data, 2)
+    if magic != 42 or ifd + 2 > len(data):
+        return None
+    (n,) = struct.unpack_from(order + "H", data, ifd)
+    if ifd + 2 + 12 * n > len(data):
+        return None
+    tags: dict[int, int | None] = {}
+    for k in range(n):
+        tag, kind, count, value = struct.unpack_from(order + "HHI4s", data, ifd + 2 + 12 * k)
+        single = count == 1 and kind in (_TIFF_SHORT, _TIFF_LONG)
+        tags[tag] = struct.unpack_from(order + ("H" if kind == _TIFF_SHORT else "I"),
+                                       value)[0] if single else None
+    return order, tags
+
+
+def plain_depth_pixels(data: bytes) -> np.ndarray | None:
+    """The (H, W) uint16 pixels of an uncompressed single-strip 16-bit grey TIFF (as C3VD writes
+    its depth), read without a decoder (a view of `data` when little-endian); None for any other
+    TIFF or anything else, which OpenCV then decodes."""
+    parsed = _tiff_tags(data)
+    if parsed is None:
+        return None
+    order, tags = parsed
+    w, h = tags.get(_TIFF_WIDTH), tags.get(_TIFF_HEIGHT)
+    offset, nbytes = tags.get(_TIFF_STRIP_OFFSETS), tags.get(_TIFF_STRIP_BYTES)
+    plain = (all(tags.get(t) == v for t, v in _PLAIN_REQUIRED.items())
+             and all(tags.get(t, 1) == 1 for t in _PLAIN_ONE_OR_ABSENT)
+             and not any(t in tags for t in _TIFF_TILES))
+    if (not plain or not w or not h or offset is None or nbytes != w * h * 2
+            or offset + nbytes > len(data)):
+        return None
+    pixels = np.frombuffer(data, order + "u2", count=w * h, offset=offset).reshape(h, w)
+    return pixels if order == "<" else pixels.astype(np.uint16)
+
+
 def decode_depth_raw(data: bytes, path: Path) -> np.ndarray:
-    """16-bit grey TIFF bytes → (H, W) uint16 raw depth code."""
+    """16-bit grey TIFF bytes → (H, W) uint16 raw depth code (read-only when read in place)."""
+    plain = plain_depth_pixels(data)
+    if plain is not None:
+        return plain
     img = imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError("corrupt or unreadable depth image", path)
