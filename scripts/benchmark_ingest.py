@@ -104,7 +104,8 @@ def store_differences(a: Path, b: Path) -> list[str]:
             n = np.count_nonzero(va != vb)
             line = f"{k}: {n} of {va.size} values differ"
             if va.dtype.kind == "f":
-                line += f", max |Δ| {np.abs(va.astype(float) - vb).max():.3g}"
+                d = np.abs(va.astype(float) - vb)
+                line += f", |Δ| mean {d.mean():.2g}, max {d.max():.3g}"
             out.append(line)
         keys = set(fa.attrs) | set(fb.attrs)
         differ = sorted(k for k in keys if k not in fa.attrs or k not in fb.attrs
