@@ -32,8 +32,8 @@ SCHEMA_VERSION = 1
 
 # LZ4 saves little on camera images for the largest encoding cost of a frame: 18 % of the RGB
 # bytes of the synthetic C3VD-sized frames (real frames, with sensor noise, are unlikely to do
-# better; none were at hand to measure) for 2.1 ms of CPU at 675×540, as much as undistorting the
-# frame's RGB. So with LZ4, RGB chunks are stored in the filter's layout uncompressed; depth
+# better; none were at hand to measure) for 2.1 ms of CPU a frame at 675×540, 7 % of decoding
+# its PNG. So with LZ4, RGB chunks are stored in the filter's layout uncompressed; depth
 # (shuffled) and validity compress well.
 RGB_LZ4_PAYS = False
 

@@ -196,7 +196,8 @@ def _ingest_params(settings: IngestSettings, frames: FrameRange | None,
 
 # how `input_content_hash` is made (recorded in the store). The frames' files are hashed with
 # xxh3-128 (non-cryptographic, ~20× faster than blake2b: it tells changed inputs apart, it is
-# no defence against crafted ones); this name changed with it, and so did every store's hash
+# no defence against crafted ones); before, blake2b took every byte, so a store built now has
+# another hash than the same input gave then
 CONTENT_HASH_METHOD = ("blake2b-256 of the intrinsics file, the pose file and, per frame, the "
                        "xxh3-128 digests of its RGB and depth files")
 
