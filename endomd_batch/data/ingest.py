@@ -303,7 +303,10 @@ def _write_frames(files: c3vd.SequenceFiles, ids: list[int], intr_native: OmniIn
                 if i is not None:
                     pending.append(pool.submit(work, i, samples.pop(i, None)))
 
-            for _ in range(2 * workers):
+            # besides two per worker, as many frames as there are samples: the pool decodes them
+            # while this thread makes the geometry (≈ 0.2 s at 2 threads, about their decoding)
+            # instead of waiting for it
+            for _ in range(2 * workers + len(sample_ids)):
                 submit_next()
             try:
                 geom = _geometry([f.result() for f in sample_list], intr_native,
