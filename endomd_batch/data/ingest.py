@@ -19,9 +19,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import h5py
 import numpy as np
+import xxhash
 
 from endomd_batch.atomic import atomic_path
 from endomd_batch.data import c3vd
@@ -194,9 +194,17 @@ def _ingest_params(settings: IngestSettings, frames: FrameRange | None,
     }
 
 
+# how `input_content_hash` is made (recorded in the store). The frames' files are hashed with
+# xxh3-128 (non-cryptographic, ~20× faster than blake2b: it tells changed inputs apart, it is
+# no defence against crafted ones); before, blake2b took every byte, so a store built now has
+# another hash than the same input gave then
+CONTENT_HASH_METHOD = ("blake2b-256 of the intrinsics file, the pose file and, per frame, the "
+                       "xxh3-128 digests of its RGB and depth files")
+
+
 def _source_hash(intr_path: Path, pose_path: Path | None):
     """The content hash of the sources, begun with the intrinsics and the pose file (the frames'
-    files follow as they are written)."""
+    files' digests follow as they are written): CONTENT_HASH_METHOD."""
     content = hashlib.blake2b(digest_size=32)
     content.update(intr_path.read_bytes())
     if pose_path is not None:
@@ -245,9 +253,8 @@ def ingest_sequence(
         try:
             geom = _write_frames(files, ids, intr_native, intr_path, settings, writer, content,
                                  progress)
-            pinhole = geom.tables.pinhole
             writer.finish(
-                K=pinhole.matrix,
+                K=geom.tables.pinhole.matrix,
                 frame_index=np.asarray(ids),
                 poses=None if poses_all is None else poses_all[ids],
                 attrs={
@@ -257,6 +264,7 @@ def ingest_sequence(
                     "tags": list(tags),
                     "input_fingerprint": fingerprint,
                     "input_content_hash": content.hexdigest(),
+                    "input_content_hash_method": CONTENT_HASH_METHOD,
                     "ingest_params": params,
                     "source_size": list(geom.source_size),
                 },
@@ -295,7 +303,10 @@ def _write_frames(files: c3vd.SequenceFiles, ids: list[int], intr_native: OmniIn
                 if i is not None:
                     pending.append(pool.submit(work, i, samples.pop(i, None)))
 
-            for _ in range(2 * workers):
+            # besides two per worker, as many frames as there are samples: the pool decodes them
+            # while this thread makes the geometry (≈ 0.2 s at 2 threads, about their decoding)
+            # instead of waiting for it
+            for _ in range(2 * workers + len(sample_ids)):
                 submit_next()
             try:
                 geom = _geometry([f.result() for f in sample_list], intr_native,
@@ -327,7 +338,7 @@ class _Decoded:
 
     rgb_path: Path
     depth_path: Path
-    bgr: np.ndarray  # (H, W, 3) uint8, OpenCV's channel order (the remap is per channel)
+    rgb: np.ndarray  # (H, W, 3) uint8
     code: np.ndarray  # (H, W) uint16 raw depth code
     rgb_hash: bytes
     depth_hash: bytes
@@ -343,21 +354,20 @@ def _decode(files: c3vd.SequenceFiles, i: int) -> _Decoded:
     rgb_path, depth_path = files.rgb[i], files.depth[i]
     rgb_b = c3vd.read_bytes(rgb_path)
     dep_b = c3vd.read_bytes(depth_path)
-    bgr = c3vd.decode_bgr(rgb_b, rgb_path)
+    rgb = c3vd.decode_rgb(rgb_b, rgb_path)
     code = c3vd.decode_depth_raw(dep_b, depth_path)
-    return _Decoded(rgb_path, depth_path, bgr, code,
-                    hashlib.blake2b(rgb_b, digest_size=16).digest(),
-                    hashlib.blake2b(dep_b, digest_size=16).digest())
+    return _Decoded(rgb_path, depth_path, rgb, code, xxhash.xxh3_128_digest(rgb_b),
+                    xxhash.xxh3_128_digest(dep_b))
 
 
 def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: Path,
               settings: IngestSettings) -> _Geometry:
     """Corner mask, pinhole and remap tables from the sampled frames (the first sets the size)."""
-    src_h, src_w = samples[0].bgr.shape[:2]
+    src_h, src_w = samples[0].rgb.shape[:2]
     for d in samples:
         _check_size(d, (src_w, src_h))
     intr = _match_intrinsics(intr_native, src_w, src_h, intr_path)
-    valid_src = corner_mask([d.bgr for d in samples], settings.fov_mask_threshold)
+    valid_src = corner_mask([d.rgb for d in samples], settings.fov_mask_threshold)
     pinhole = fit_pinhole(intr, settings.width_px, settings.height_px, valid_src,
                           settings.fov_margin_px)
     return _Geometry((src_w, src_h), build_remap(intr, pinhole, valid_src))
@@ -365,7 +375,7 @@ def _geometry(samples: list[_Decoded], intr_native: OmniIntrinsics, intr_path: P
 
 def _check_size(d: _Decoded, size: tuple[int, int]) -> None:
     """The RGB frame has the sequence's size (`size`: the first frame's), its depth the same."""
-    h, w = d.bgr.shape[:2]
+    h, w = d.rgb.shape[:2]
     if (w, h) != size:
         raise InputError(f"frame size {w}x{h} differs from {size[0]}x{size[1]}", d.rgb_path)
     if d.code.shape != (h, w):
@@ -377,7 +387,7 @@ def _finish_frame(d: _Decoded, geom: _Geometry, settings: IngestSettings,
                   writer: FrameStoreWriter) -> tuple[bytes, ...]:
     """Undistort one decoded frame and compress its chunks."""
     _check_size(d, geom.source_size)
-    z = c3vd.depth_code_to_mm(d.code, settings.depth_max_mm)
-    rgb_out = cv2.cvtColor(remap_rgb(d.bgr, geom.tables), cv2.COLOR_BGR2RGB)
-    depth_out, valid_out = remap_depth(z, geom.tables, settings.depth_edge_rel_tol)
+    rgb_out = remap_rgb(d.rgb, geom.tables)
+    depth_out, valid_out = remap_depth(d.code, geom.tables, settings.depth_edge_rel_tol,
+                                       c3vd.depth_mm_per_code(settings.depth_max_mm))
     return writer.encode(rgb_out, depth_out, valid_out)
