@@ -8,6 +8,7 @@ Projection inverts the polynomial for the smallest positive root.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -150,8 +151,10 @@ def unproject(intr: OmniIntrinsics, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.stack([qx, qy, intr.poly(rho)], axis=-1)
 
 
+@functools.lru_cache(maxsize=16)
 def _rho_table(intr: OmniIntrinsics, n: int = 8192) -> tuple[np.ndarray, np.ndarray]:
-    """Samples of ρ and the matching elevation angle atan2(r, z) along the valid monotone range."""
+    """Samples of ρ and the matching elevation angle atan2(r, z) along the valid monotone range
+    (read-only; made once per intrinsics: fit_pinhole projects 61 times with the same ones)."""
     rho_max = 1.5 * math.hypot(intr.width, intr.height)
     rho = np.linspace(0.0, rho_max, n)
     z = intr.poly(rho)
@@ -161,7 +164,10 @@ def _rho_table(intr: OmniIntrinsics, n: int = 8192) -> tuple[np.ndarray, np.ndar
     # keep the leading strictly increasing run: past it the polynomial folds back
     stop = int(np.argmin(inc)) + 1 if not inc.all() else n
     ok[stop:] = False
-    return rho[ok], angle[ok]
+    rho, angle = rho[ok], angle[ok]
+    rho.setflags(write=False)
+    angle.setflags(write=False)
+    return rho, angle
 
 
 def project(intr: OmniIntrinsics, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -175,7 +181,7 @@ def project(intr: OmniIntrinsics, points: np.ndarray) -> tuple[np.ndarray, np.nd
     r = np.hypot(x, y)
     angle = np.arctan2(r, z)
     rho_tab, ang_tab = _rho_table(intr)
-    valid = (angle <= ang_tab[-1]) & (np.linalg.norm(p, axis=-1) > 0)
+    valid = (angle <= ang_tab[-1]) & ((r > 0) | (z != 0))  # not the origin
     rho = np.interp(angle, ang_tab, rho_tab)
     # Newton on g(ρ) = poly(ρ)·sinθ − ρ·cosθ (the same root, well-conditioned at θ→0)
     s, c = np.sin(angle), np.cos(angle)
