@@ -45,7 +45,8 @@ class IngestSettings(Section):
     compression: Literal["lz4", "gzip", "none"] = Field(
         "lz4",
         description="Chunk compression of the frame store: lz4 (fast; HDF5 filter 32004, readable "
-        "with hdf5plugin), gzip (any HDF5 reader, ~20× slower to write) or none.",
+        "with hdf5plugin; depth and validity compressed, RGB stored raw in the filter's layout, "
+        "where LZ4 saves little), gzip (any HDF5 reader, ~20× slower to write) or none.",
     )
     compression_level: int = Field(1, ge=1, le=9, description="gzip level (compression: gzip).")
     workers: int = Field(
