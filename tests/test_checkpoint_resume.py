@@ -166,6 +166,10 @@ def test_a_sigkilled_slam_command_resumes_to_the_same_result(store, reference, t
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (out / "trajectory.txt").exists()
+    # a kill inside an atomic write (an EXR mask, here) leaves its temporary: the resumed command
+    # sweeps it, as `process` does at the start of every job (else it stays among the outputs)
+    (out / "transient").mkdir(exist_ok=True)
+    (out / "transient" / ".0003.exr.k1ll3d.part.exr").write_bytes(b"half an EXR")
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "resumed after frame" in done.stderr

@@ -50,7 +50,7 @@ def cohort(tmp_path_factory):
     """Three good tiny sequences, a corrupt one and a missing one; one uninterrupted run."""
     tmp = tmp_path_factory.mktemp("cohort")
     data = tmp / "data"
-    make_dataset(data, 3, frames=10)
+    make_dataset(data, 3, frames=16)
     shutil.copytree(data / "tiny_000", data / "corrupt")
     (data / "corrupt" / "rgb" / "0003.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     manifest = write_cohort(tmp, data, GOOD + ["missing", "corrupt"], out="ref")
@@ -102,7 +102,9 @@ def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
     root = tmp / "faulty"
     rng = random.Random(20240607)
     faulty = FaultyCommand(tmp, manifest, rng)
-    plan = ["checkpoint write", "random", "mesh export", "ledger commit", "command", "random"]
+    # the kills that need a job running come while most of the cohort's work is still ahead
+    # (with the fused kernel the three tiny sequences are done within a few kills)
+    plan = ["random", "command", "checkpoint write", "random", "mesh export", "ledger commit"]
     kills, missed = [], []
     for kind in plan:
         hit = next((h for _ in range(3) if (h := faulty.kill(kind)) is not None), None)

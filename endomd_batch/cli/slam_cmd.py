@@ -9,6 +9,7 @@ from rich.console import Console
 
 from endomd_batch.config import load_config
 from endomd_batch.job.slam_stage import run_slam_stage
+from endomd_batch.job.stages import sweep_partial_files
 from endomd_batch.paths import writable_dir
 
 
@@ -21,6 +22,8 @@ def slam(
     """Track, gate, relocalize and map one sequence; write the per-sequence output contract."""
     cfg = load_config(config, list(set_))
     writable_dir(out)
+    # what a killed earlier run left half-written (an EXR, a checkpoint), as `process` does
+    sweep_partial_files(out)
     console = Console(stderr=True)
     with console.status("slam…") as status:
         def progress(done, total, log):
