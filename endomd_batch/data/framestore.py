@@ -2,7 +2,8 @@
 
 Layout (schema version 1):
   /rgb          uint8   (N, H, W, 3)  one chunk per frame, LZ4 filter (chunks stored in its
-                                      layout uncompressed: RGB_LZ4_PAYS), or gzip / none
+                                      layout uncompressed, see FrameStoreWriter.encode), or
+                                      gzip / none
   /depth        float32 (N, H, W)     z-depth in mm, 0 where invalid; chunk per frame, shuffle+LZ4
   /valid        uint8   (N, H, W)     1 where depth is valid
   /K            float64 (3, 3)        pinhole intrinsics at (W, H); pixel centres at integers
@@ -29,13 +30,6 @@ from endomd_batch import __version__
 from endomd_batch.errors import InputError
 
 SCHEMA_VERSION = 1
-
-# LZ4 saves little on camera images for the largest encoding cost of a frame: 18 % of the RGB
-# bytes of the synthetic C3VD-sized frames (real frames, with sensor noise, are unlikely to do
-# better; none were at hand to measure) for 2.1 ms of CPU a frame at 675×540, 7 % of decoding
-# its PNG. So with LZ4, RGB chunks are stored in the filter's layout uncompressed; depth
-# (shuffled) and validity compress well.
-RGB_LZ4_PAYS = False
 
 
 @dataclass(frozen=True)
@@ -109,9 +103,13 @@ class FrameStoreWriter:
         )
 
     def encode(self, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> tuple[bytes, ...]:
+        """The three chunks of a frame. With LZ4, RGB is stored in the filter's layout but not
+        compressed: LZ4 saved 18 % of the RGB bytes of the synthetic C3VD-sized frames (real
+        frames, with sensor noise, are unlikely to do better) for 2.1 ms of CPU a frame at
+        675×540, the largest encoding cost; depth (shuffled) and validity compress well."""
         c, lv = self.compression, self.level
         return (
-            encode_chunk(rgb, c, lv, False, lz4_stored=not RGB_LZ4_PAYS),
+            encode_chunk(rgb, c, lv, False, lz4_stored=True),
             encode_chunk(depth.astype(np.float32, copy=False), c, lv, True),
             encode_chunk(valid.view(np.uint8) if valid.dtype == bool else valid.astype(np.uint8),
                          c, lv, False),
