@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from endomd_batch.data.c3vd import depth_code_to_mm, depth_mm_per_code
+from endomd_batch.data.c3vd import DEPTH_CODE_CLIPPED, depth_mm_per_code
 from endomd_batch.data.omni import C3VDV2_INTRINSICS, project
 from endomd_batch.data.undistort import build_remap, fit_pinhole, remap_depth
 from endomd_batch.geometry import pinhole as pinhole_model
@@ -11,6 +11,14 @@ from endomd_batch.geometry.camera import Camera
 
 TOL = 0.02
 MM_PER_CODE = depth_mm_per_code(100.0)
+
+
+def _code_to_mm(code):
+    """The format's rule on its own (doc §3): z = code · 100 / 65535 mm; 0 (no surface hit,
+    corner mask) and 65535 (clipped) are invalid, 0 mm."""
+    z = code.astype(np.float64) * MM_PER_CODE
+    z[code == DEPTH_CODE_CLIPPED] = 0.0
+    return z
 
 
 def _source_coords(intr, pin):
@@ -25,7 +33,7 @@ def _reference(code, su, sv, inside):
     4 neighbours are valid and within TOL of the smallest, else the nearest valid sample. Returns
     (depth, valid, blended, tie): `tie` marks blocks on the tolerance's boundary (float rounding
     decides them)."""
-    z = depth_code_to_mm(code).astype(np.float64)
+    z = _code_to_mm(code)
     H, W = code.shape
     out = np.zeros(su.shape)
     ok = np.zeros(su.shape, bool)

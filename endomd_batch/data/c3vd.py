@@ -307,13 +307,3 @@ DEPTH_CODE_CLIPPED = 65535
 def depth_mm_per_code(depth_max_mm: float = 100.0) -> float:
     """The depth code's scale: mm per unit (the codes' range 0…65535 spans 0…depth_max_mm)."""
     return depth_max_mm / float(DEPTH_CODE_CLIPPED)
-
-
-def depth_code_to_mm(code: np.ndarray, depth_max_mm: float = 100.0) -> np.ndarray:
-    """C3VD depth code → z in mm (float32), 0 where invalid: a depth is valid iff it is > 0.
-
-    z_mm = code / 65535 · 100; code 0 (no hit, corner mask) and 65535 (clipped) are invalid.
-    """
-    z = np.multiply(code, np.float32(depth_mm_per_code(depth_max_mm)), dtype=np.float32)
-    z[code == DEPTH_CODE_CLIPPED] = 0.0
-    return z
