@@ -1,5 +1,5 @@
-"""open3d's compiled core (geometry, pipelines, camera, utility, io), without the Python layers
-the exports never use.
+"""open3d's compiled core (geometry, pipelines, io, core, t.geometry), without the Python layers
+the exports and the report never use.
 
 `import open3d` runs `open3d/__init__.py`, which always imports `open3d.visualization` (dash,
 pandas, plotly) and `open3d.ml` (its bundled datasets import scikit-learn and scipy.stats):
@@ -7,8 +7,8 @@ measured 1.6–2.5 s of CPU per process on this project's 2-core machine, of whi
 compiled module itself is ~0.6 s. Every worker process pays it once, at its first mesh export.
 The exports use only the compiled `open3d.cpu.pybind` module (the same classes `open3d.geometry`
 etc. are: the package re-exports them), so it is loaded directly, under its own name: a later
-`import open3d` in the same process (the report's thumbnails) then finds it in `sys.modules` and
-gets the very same module objects. Anything unusual — open3d already imported, a CUDA build
+`import open3d` in the same process (the synthetic-data generator's) then finds it in
+`sys.modules` and gets the very same module objects. Anything unusual — open3d already imported, a CUDA build
 (whose package picks the CUDA module at import; loading the CPU one beside it would register
 the same classes twice), a layout this does not know — takes the ordinary `import open3d`.
 """

@@ -19,6 +19,7 @@ import numpy as np
 
 from endomd_batch.atomic import write_bytes_atomic
 from endomd_batch.errors import InputError
+from endomd_batch.export.open3d_core import open3d_core
 
 VIEWS = ("side", "top", "end")
 BACKGROUND = (245, 245, 245)  # RGB, uint8
@@ -34,7 +35,7 @@ class MeshArrays:
 
 def read_mesh(path: Path) -> MeshArrays:
     """Vertices, triangles and vertex colours of a triangle mesh PLY (grey without colours)."""
-    import open3d as o3d
+    o3d = open3d_core()
 
     path = Path(path)
     if not path.is_file():
@@ -70,7 +71,7 @@ def view_directions(axes: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]
 
 
 def raycasting_scene(mesh: MeshArrays):
-    import open3d as o3d
+    o3d = open3d_core()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
@@ -82,7 +83,7 @@ def render_view(mesh: MeshArrays, look: np.ndarray, up: np.ndarray, width: int, 
                 fov_deg: float = 40.0, scene=None) -> np.ndarray:
     """(H, W, 3) uint8 RGB picture of the mesh seen along `look` with `up` at the top;
     `fov_deg` is the vertical field of view; `scene`: the mesh's RaycastingScene, if built."""
-    import open3d as o3d
+    o3d = open3d_core()
 
     look = look / np.linalg.norm(look)
     up = up - look * float(up @ look)

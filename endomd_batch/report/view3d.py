@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from endomd_batch.export.open3d_core import open3d_core
 from endomd_batch.export.tum import read_tum
 from endomd_batch.outputs_contract import SequenceOutputs
 
@@ -52,7 +53,7 @@ def decimation_method(n_in: int, max_triangles: int) -> str | None:
 def decimated_mesh(path: Path, max_triangles: int = MAX_TRIANGLES):
     """(vertices, triangles, colours) of mesh.ply with at most max_triangles (open3d's quadric
     decimation, vertex colours kept), and the triangle count before."""
-    import open3d as o3d
+    o3d = open3d_core()
 
     mesh = o3d.io.read_triangle_mesh(str(path))
     n_in = len(mesh.triangles)
