@@ -41,8 +41,8 @@ def _edge_scene(cam, isotropic, dtype, n=2000, scales3=True):
     side = torch.stack([torch.full((m,), 1.0, dtype=dtype), torch.rand(m, generator=gen, dtype=dtype) - 0.5], 1)
     lim_xp = fov_limits(cam)[1]
     extra = {
-        "behind": torch.stack([torch.zeros(m), torch.zeros(m), -z.cpu()], 1).to(dtype),
-        "far": torch.stack([torch.zeros(m), torch.zeros(m), z.cpu() + 100], 1).to(dtype),
+        "behind": torch.stack([torch.zeros_like(z), torch.zeros_like(z), -z], 1),
+        "far": torch.stack([torch.zeros_like(z), torch.zeros_like(z), z + 100], 1),
         "outside": torch.cat([side * z[:, None] * 4.0, z[:, None]], 1),
         "clamped": torch.cat([side * z[:, None] * (lim_xp * 1.15), z[:, None]], 1),
     }
