@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from endomd_batch.data.synth.lens_depth import LENS_DEPTH_MM, corrupt_under
 from endomd_batch.data.synth.noise import SmoothNoise1D, smoothstep
 from endomd_batch.data.synth.spec import FLUSH_GAP_MIN, FLUSH_LEAD_MIN, FLUSH_TAIL_MIN
 
@@ -28,7 +29,6 @@ DROP_WASH_PROB = 0.5  # a flush replaces a drop by a new one with this probabili
 DEBRIS_WASH_PROB = 0.3
 DEBRIS_PALETTE = np.array([[0.42, 0.30, 0.12], [0.52, 0.44, 0.18], [0.30, 0.20, 0.10],
                            [0.55, 0.36, 0.20]], np.float32)  # display RGB of fecal debris
-LENS_DEPTH_MM = 2.0  # debris depth under `depth_corruption`
 MIN_LIFETIME = 15
 MAX_GAP = 30
 # a flush frame keeps at most this much of the (blurred, warped) scene
@@ -68,7 +68,7 @@ def flush_envelope(intervals: list[tuple[int, int]], frames: int) -> np.ndarray:
 class Blob:
     """One drop or debris instance on the lens, alive on frames [start, stop)."""
 
-    kind: str  # "drop" or "debris"
+    kind: str  # "drop" or "debris"; "refract" (ball-lens drop) or "film": see lens_artefacts
     start: int
     stop: int
     centre: np.ndarray  # (stop-start, 2) offset from the image centre, image heights
@@ -77,6 +77,8 @@ class Blob:
     phases: np.ndarray  # (stop-start, K)
     colour: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float32))
     pattern: np.ndarray | None = None  # small lattice for the debris surface
+    strength: float = 0.0  # a film's haze
+    depth_mode: str = "model"  # what the depth shows under it with depth corruption on
 
     def active(self, frame: int) -> bool:
         return self.start <= frame < self.stop
@@ -84,10 +86,11 @@ class Blob:
 
 def plan_contamination(rng: np.random.Generator, frames: int, kind: str, count: int,
                        radius: float, drift: float, lifetime: float, aspect: float,
-                       flushes: list[tuple[int, int]]) -> list[Blob]:
+                       flushes: list[tuple[int, int]],
+                       radius_range: tuple[float, float] | None = None) -> list[Blob]:
     """All drop (or debris) instances of a sequence: `count` slots, each a chain of instances."""
     blobs: list[Blob] = []
-    wash = DROP_WASH_PROB if kind == "drop" else DEBRIS_WASH_PROB
+    wash = DEBRIS_WASH_PROB if kind == "debris" else DROP_WASH_PROB
     for slot_rng in rng.spawn(count):
         start = 0
         while start < frames:
@@ -99,16 +102,27 @@ def plan_contamination(rng: np.random.Generator, frames: int, kind: str, count: 
                     stop = nxt = fe
                     break
             stop = min(stop, frames)
-            blobs.append(_make_blob(slot_rng, kind, start, stop, radius, drift, aspect))
+            blobs.append(make_blob(slot_rng, kind, start, stop, radius, drift, aspect,
+                                   radius_range))
             start = nxt
     return blobs
 
 
-def _make_blob(rng: np.random.Generator, kind: str, start: int, stop: int, radius: float,
-               drift: float, aspect: float) -> Blob:
+def blob_radius(rng: np.random.Generator, radius: float,
+                radius_range: tuple[float, float] | None) -> float:
+    """A blob's radius (image heights): log-uniform in `radius_range`, else in 0.6…1.5 × `radius`
+    (one uniform draw either way)."""
+    if radius_range is None:
+        return radius * float(np.exp(rng.uniform(np.log(0.6), np.log(1.5))))
+    return float(np.exp(rng.uniform(np.log(radius_range[0]), np.log(radius_range[1]))))
+
+
+def make_blob(rng: np.random.Generator, kind: str, start: int, stop: int, radius: float,
+              drift: float, aspect: float, radius_range: tuple[float, float] | None = None
+              ) -> Blob:
     n = stop - start
-    r = radius * float(np.exp(rng.uniform(np.log(0.6), np.log(1.5))))
-    if kind == "drop":
+    r = blob_radius(rng, radius, radius_range)
+    if kind != "debris":
         k = np.arange(2, 5)
         harm = rng.uniform(0.0, 0.08, len(k)) / np.sqrt(k - 1)
     else:
@@ -145,7 +159,7 @@ class LensResult:
     debris_mask: np.ndarray  # (H, W) bool
 
 
-def _blob_geometry(blob: Blob, frame: int, width: int, height: int):
+def blob_geometry(blob: Blob, frame: int, width: int, height: int):
     """Pixel box and the per-pixel outline coordinates of a blob at a frame, or None if unseen."""
     i = frame - blob.start
     cu = (width - 1) / 2.0 + blob.centre[i, 0] * height
@@ -171,8 +185,10 @@ def _blob_geometry(blob: Blob, frame: int, width: int, height: int):
 
 
 def apply_lens(image: np.ndarray, depth: np.ndarray, blobs: list[Blob], frame: int,
-               view: np.ndarray, corrupt_depth: bool) -> LensResult:
-    """Composite every blob alive at `frame` over `image` (drops first, debris on top)."""
+               view: np.ndarray, corrupt_depth: bool,
+               depth_noise: np.ndarray | None = None) -> LensResult:
+    """Composite every drop and debris blob alive at `frame` over `image` (drops first, debris
+    on top); other kinds are left to `lens_artefacts.apply_more_lens`."""
     h, w = image.shape[:2]
     img = image.copy()
     dep = depth.copy()
@@ -181,7 +197,7 @@ def apply_lens(image: np.ndarray, depth: np.ndarray, blobs: list[Blob], frame: i
         for blob in blobs:
             if blob.kind != kind or not blob.active(frame):
                 continue
-            geo = _blob_geometry(blob, frame, w, h)
+            geo = blob_geometry(blob, frame, w, h)
             if geo is None:
                 continue
             (v0, v1, u0, u1), cu, cv, dx, dy, phi, rho, r_bound, alpha = geo
@@ -193,11 +209,13 @@ def apply_lens(image: np.ndarray, depth: np.ndarray, blobs: list[Blob], frame: i
                 if corrupt_depth:
                     seen = cv2.remap(depth.astype(np.float32), src[0], src[1], cv2.INTER_NEAREST,
                                      borderMode=cv2.BORDER_REPLICATE)
-                    dep[v0:v1, u0:u1][inside] = seen[inside]
+                    corrupt_under(dep[v0:v1, u0:u1], inside, blob.depth_mode, seen, rho,
+                                  depth_noise, (v0, v1, u0, u1))
             else:
                 col = _debris_colour(blob, dx, dy, rho, r_bound)
                 if corrupt_depth:
-                    dep[v0:v1, u0:u1][inside] = LENS_DEPTH_MM
+                    corrupt_under(dep[v0:v1, u0:u1], inside, blob.depth_mode, LENS_DEPTH_MM, rho,
+                                  depth_noise, (v0, v1, u0, u1))
             patch = img[v0:v1, u0:u1]
             a = alpha[..., None]
             patch[:] = patch * (1.0 - a) + col * a

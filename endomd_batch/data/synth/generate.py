@@ -1,10 +1,11 @@
 """`generate_sequence`: one synthetic degraded colonoscopy sequence, written like real C3VDv2 data.
 
 Pipeline: flush schedule → camera step lengths → colon mesh and texture → trajectory → per frame:
-render (clean) → lens drops/debris → flush wash-out → encode. Every random choice comes from
-one `numpy.random.default_rng(spec.seed)` split into independent child streams per component,
-so switching a degradation off leaves the colon, the camera path and the other degradations
-unchanged, and the same spec always gives byte-identical files.
+render (clean) → lens drops/debris → ball-lens drops, films (`lens_artefacts`) → flush wash-out →
+encode. Every random choice comes from one `numpy.random.default_rng(spec.seed)` split into
+independent child streams per component (`_streams`), so switching a degradation off leaves the
+colon, the camera path and the other degradations unchanged, and the same spec always gives
+byte-identical files.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from endomd_batch.data.synth.degrade import (
     plan_contamination,
     plan_flushes,
 )
+from endomd_batch.data.synth.lens_artefacts import apply_more_lens, plan_more_lens, set_depth_modes
+from endomd_batch.data.synth.lens_depth import depth_noise
 from endomd_batch.data.synth.render import Renderer
 from endomd_batch.data.synth.spec import SynthSpec
 from endomd_batch.data.synth.texture import MucosaTexture
@@ -36,6 +39,18 @@ from endomd_batch.errors import InputError
 
 FPS = 29.97  # C3VD's frame rate, for the summary sheet's speed in mm/s
 MESH_COLOUR_FOOTPRINT_MM = 0.3
+# the root's first nine child streams (the original components) and the later ones, spawned after
+# them so the first nine never change: 0–4 the later lens artefact families (stuck debris,
+# ball-lens, sliding and stuck drops, films), 5 depth modes, 6 depth noise, 7 spare
+N_BASE_STREAMS = 9
+N_LATER_STREAMS = 8
+NEW_KINDS = ("refract", "film")
+
+
+def _streams(seed: int) -> tuple[list[np.random.Generator], list[np.random.Generator]]:
+    root = np.random.default_rng(seed)
+    base = root.spawn(N_BASE_STREAMS)
+    return base, root.spawn(N_LATER_STREAMS)
 
 
 @dataclass(frozen=True)
@@ -82,8 +97,8 @@ class _Scene:
 
 def build_scene(spec: SynthSpec) -> _Scene:
     """Everything but the pixels: colon, texture, poses (as written to pose.txt), lens plan."""
-    root = np.random.default_rng(spec.seed)
-    (r_flush, r_steps, r_colon, r_tex, r_traj, r_drops, r_debris, _r_noise, _r_fx) = root.spawn(9)
+    base, later = _streams(spec.seed)
+    (r_flush, r_steps, r_colon, r_tex, r_traj, r_drops, r_debris, _r_noise, _r_fx) = base
     flushes = plan_flushes(r_flush, spec.frames, spec.flush_count, spec.flush_frames)
     steps = plan_steps(r_steps, spec.frames, spec.speed_median_mm, spec.speed_max_mm, flushes,
                        spec.flush_travel_mm)
@@ -95,15 +110,20 @@ def build_scene(spec: SynthSpec) -> _Scene:
     # render with exactly the poses readers will parse from pose.txt
     poses = np.stack([writer.parse_pose_line(writer.pose_line(p)) for p in traj.poses])
     aspect = spec.width / spec.height
-    blobs: list[Blob] = []
+    drops: list[Blob] = []
+    debris: list[Blob] = []
+    rr = spec.artefact_radius_range
     if spec.drops and spec.drop_count:
-        blobs += plan_contamination(r_drops, spec.frames, "drop", spec.drop_count,
-                                    spec.drop_radius, spec.drift, spec.lifetime_frames, aspect,
-                                    flushes)
+        drops = plan_contamination(r_drops, spec.frames, "drop", spec.drop_count,
+                                   spec.drop_radius, spec.drift, spec.lifetime_frames, aspect,
+                                   flushes, rr)
     if spec.debris and spec.debris_count:
-        blobs += plan_contamination(r_debris, spec.frames, "debris", spec.debris_count,
+        debris = plan_contamination(r_debris, spec.frames, "debris", spec.debris_count,
                                     spec.debris_radius, spec.drift, spec.lifetime_frames, aspect,
-                                    flushes)
+                                    flushes, rr)
+    more = plan_more_lens(spec, later, flushes)
+    set_depth_modes(spec, [drops, debris, *more], later[5])
+    blobs = [b for family in (drops, debris, *more) for b in family]
     return _Scene(colon=colon, texture=texture, poses=poses, flushes=flushes, blobs=blobs)
 
 
@@ -146,8 +166,10 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
             else:
                 labels = [write(i) for i in range(spec.frames)]
             mesh_job.result()
-        lines = ["frame,flush,drop_fraction,debris_fraction"]
-        lines += [f"{i},{f},{d:.6f},{b:.6f}" for i, (f, d, b) in enumerate(labels)]
+        lines = ["frame,flush,drop_fraction,debris_fraction"
+                 + (",film_fraction" if spec.film_count else "")]
+        lines += [f"{i},{f},{d:.6f},{b:.6f}" + (f",{m:.6f}" if spec.film_count else "")
+                  for i, (f, d, b, m) in enumerate(labels)]
         (gt_dir / "labels.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
 
         speeds = np.linalg.norm(np.diff(scene.poses[:, :3, 3], axis=0), axis=-1)
@@ -172,6 +194,7 @@ class _Frame:
     depth_mm: np.ndarray  # (H, W) float64, corrupted under the lens where the spec says so
     drop: np.ndarray | None  # (H, W) bool lens masks, None while no blob is alive
     debris: np.ndarray | None
+    film: np.ndarray | None = None  # None also while no film is on
 
 
 @dataclass(frozen=True)
@@ -185,15 +208,19 @@ class _FrameMaker:
     envelope: np.ndarray  # (frames,) flush strength
     noise_rngs: list[np.random.Generator]
     flush_rngs: list[np.random.Generator]
+    depth_rngs: list[np.random.Generator] | None  # depth-noise fields, only where a mode needs one
     occlusion_png: bytes  # the (empty) occlusion mask, the same for every frame
     n_view: float  # pixels inside the scope's view (the labels' denominator)
 
     @classmethod
     def of(cls, spec: SynthSpec, scene: _Scene, renderer: Renderer) -> _FrameMaker:
         # the last two of build_scene's nine child streams: sensor noise and flush effects
-        r_noise, r_fx = np.random.default_rng(spec.seed).spawn(9)[7:9]
+        base, later = _streams(spec.seed)
+        r_noise, r_fx = base[7:9]
+        noisy = spec.depth_corruption and spec.depth_corruption_mode in ("noise", "mixed")
         return cls(spec, scene, renderer, flush_envelope(scene.flushes, spec.frames),
                    r_noise.spawn(spec.frames), r_fx.spawn(spec.frames),
+                   later[6].spawn(spec.frames) if noisy else None,
                    writer.png_bytes(np.zeros((spec.height, spec.width), np.uint8)),
                    float(renderer.view.sum()))
 
@@ -214,23 +241,34 @@ class _FrameMaker:
         if not (alive or self.envelope[i] > 0):
             return _Frame(clean, clean, depth, None, None)
         deg = clean.astype(np.float32) * (1.0 / 255.0)
-        drop = debris = None
+        drop = debris = film = None
         if alive:
-            lens = apply_lens(deg, depth, alive, i, view, self.spec.depth_corruption)
+            dnoise = None
+            if self.depth_rngs is not None:
+                dnoise = depth_noise(self.depth_rngs[i], *view.shape)
+            lens = apply_lens(deg, depth, alive, i, view, self.spec.depth_corruption, dnoise)
             deg, depth = lens.image, lens.depth_mm
             drop, debris = lens.drop_mask, lens.debris_mask
+            more = [b for b in alive if b.kind in NEW_KINDS]
+            if more:
+                res = apply_more_lens(deg, depth, more, i, view, self.spec, dnoise)
+                deg, depth, film = res.image, res.depth_mm, res.film_mask
+                drop = drop | res.drop_mask
             depth[~view] = 0.0
         if self.envelope[i] > 0:
             deg = apply_flush(deg, float(self.envelope[i]), self.flush_rngs[i])
         deg[~view] = 0.0
-        return _Frame(clean, _to_u8(deg), depth, drop, debris)
+        return _Frame(clean, _to_u8(deg), depth, drop, debris, film)
 
-    def write(self, i: int, seq_dir: Path, gt_dir: Path) -> tuple[int, float, float]:
-        """Write frame i's files; returns its labels (flush, drop and debris share of the view)."""
+    def write(self, i: int, seq_dir: Path, gt_dir: Path) -> tuple[int, float, float, float]:
+        """Write frame i's files; returns its labels (flush; drop, debris and film share of the
+        view)."""
         f = self.make(i)
         mask = np.zeros((self.spec.height, self.spec.width), np.uint8)
         if f.drop is not None:
             mask[f.drop | f.debris] = 255
+        if f.film is not None:
+            mask[f.film] = 255
         paths = writer.frame_paths(seq_dir, gt_dir, i)
         clean_png = writer.png_bytes(f.clean)
         paths["rgb"].write_bytes(clean_png if f.rgb is f.clean else writer.png_bytes(f.rgb))
@@ -240,7 +278,8 @@ class _FrameMaker:
         paths["clean"].write_bytes(clean_png)
         fd = float(f.drop.sum()) / self.n_view if f.drop is not None else 0.0
         fb = float(f.debris.sum()) / self.n_view if f.debris is not None else 0.0
-        return int(self.envelope[i] > 0), fd, fb
+        fm = float(f.film.sum()) / self.n_view if f.film is not None else 0.0
+        return int(self.envelope[i] > 0), fd, fb, fm
 
 
 def _write_mesh(path: Path, colon: ColonMesh, texture: MucosaTexture) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -84,6 +85,61 @@ class SynthSpec(BaseModel):
         "lens distance); off: depth is the model's, as in C3VDv2",
     )
 
+    # harder lens artefacts (issue: the drops/debris above are easier than real ones). All off by
+    # default, and each draws from its own random stream, so switching one off leaves the scene,
+    # the path, the flushes and every other artefact unchanged. See `lens_artefacts.py`.
+    film_count: int = Field(
+        0, ge=0, le=5, description="thin water films: large soft regions, blurred, contrast reduced"
+    )
+    film_radius: float = Field(0.35, gt=0.0, le=1.0, description="mean film radius / height")
+    film_haze: float = Field(
+        0.08, ge=0.0, le=0.3, description="strongest contrast loss of a film (0.08: 8 % haze)"
+    )
+    film_blur: float = Field(
+        0.008, ge=0.0, le=0.05, description="film blur, Gaussian σ in image heights"
+    )
+    refracting_drop_count: int = Field(
+        0, ge=0, le=20, description="ball-lens drops: a magnified view inside, a bright meniscus"
+    )
+    sliding_drop_count: int = Field(
+        0, ge=0, le=20, description="ball-lens drops sliding across the lens at `slide_speed`"
+    )
+    slide_speed: float = Field(
+        0.01, gt=0.0, le=0.1, description="sliding-drop speed, image heights per frame"
+    )
+    slide_direction_deg: float = Field(
+        90.0, ge=-360.0, le=360.0, description="sliding direction in the image (0: +u, 90: +v, down)"
+    )
+    drop_magnification: float = Field(
+        1.8, ge=1.0, le=6.0, description="magnification inside a ball-lens drop, about its centre"
+    )
+    drop_inverted: bool = Field(
+        False, description="ball-lens drops show the scene inverted (a real image, as a ball lens)"
+    )
+    stuck_drop_count: int = Field(
+        0, ge=0, le=20, description="ball-lens drops on the lens from frame 0 to the last, unmoved "
+        "(a flush does not remove them)"
+    )
+    stuck_debris_count: int = Field(
+        0, ge=0, le=20, description="debris blobs on the lens from frame 0 to the last, unmoved"
+    )
+    artefact_radius_range: tuple[float, float] | None = Field(
+        None, description="[min, max] radius / height of every drop and debris blob (log-uniform; "
+        "films excepted); None: each kind's mean radius ×0.6…1.5"
+    )
+    depth_corruption_mode: Literal["model", "holes", "near", "noise", "mixed"] = Field(
+        "model", description="with depth_corruption: what the depth shows under an artefact "
+        "(model: refracted / lens-distance depth; holes: 0; near: spurious depth a few mm from the "
+        "lens; noise: the model's depth with estimator noise; mixed: one of these per artefact)"
+    )
+
+    @field_validator("artefact_radius_range")
+    @classmethod
+    def _check_radius_range(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None and not 0.0 < v[0] <= v[1] <= 0.4:
+            raise ValueError("artefact_radius_range must be [min, max] with 0 < min ≤ max ≤ 0.4")
+        return v
+
     @field_validator("name")
     @classmethod
     def _check_name(cls, v: str) -> str:
@@ -128,16 +184,40 @@ class SynthSpec(BaseModel):
     def tags(self) -> list[str]:
         """Summary-sheet tags (the real sheet's vocabulary) for the enabled degradations."""
         tags = []
-        if self.drops and self.drop_count:
+        if (self.drops and self.drop_count) or self.film_count or self.refracting_drop_count \
+                or self.sliding_drop_count or self.stuck_drop_count:
             tags.append("water on lens")
-        if self.debris and self.debris_count:
+        if (self.debris and self.debris_count) or self.stuck_debris_count:
             tags.append("debris on lens")
         if self.flush_count:
             tags.append("water jet")
         return tags
 
+    @property
+    def has_lens_artefacts(self) -> bool:
+        """Whether anything sits on the lens (flushes aside)."""
+        tags = self.tags
+        return "water on lens" in tags or "debris on lens" in tags
+
+    def clean_lens(self, name: str | None = None) -> SynthSpec:
+        """The clean-lens control: this spec with every lens artefact off (drops, debris, films,
+        ball-lens, sliding and stuck drops, stuck debris) and everything else kept — flushes,
+        colon, path, noise, depth corruption —, optionally under another `name`. Since every
+        artefact has its own random stream, its clean frames, poses, depth (without artefacts)
+        and flush schedule equal this spec's, byte for byte."""
+        update = dict(LENS_ARTEFACTS_OFF)
+        if name is not None:
+            update["name"] = name
+        return SynthSpec.model_validate({**self.model_dump(), **update})
+
     def to_yaml(self) -> str:
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        """The spec as YAML. Fields added after the first release appear only when set, so the
+        spec.yaml of a sequence that does not use them stays byte-identical to before."""
+        data = self.model_dump(mode="json")
+        for key in LATER_FIELDS:
+            if getattr(self, key) == type(self).model_fields[key].default:
+                del data[key]
+        return yaml.safe_dump(data, sort_keys=False)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> SynthSpec:
@@ -157,3 +237,17 @@ class SynthSpec(BaseModel):
             first = exc.errors()[0]
             key = ".".join(str(p) for p in first["loc"]) or "spec"
             raise ConfigError(f"{key}: {first['msg']}", path) from None
+
+
+# What `SynthSpec.clean_lens` sets: every lens artefact off. A new artefact must be added here.
+LENS_ARTEFACTS_OFF: dict[str, object] = {
+    "drops": False, "debris": False, "film_count": 0, "refracting_drop_count": 0,
+    "sliding_drop_count": 0, "stuck_drop_count": 0, "stuck_debris_count": 0,
+}
+# fields that `to_yaml` writes only when they differ from their default
+LATER_FIELDS = (
+    "film_count", "film_radius", "film_haze", "film_blur", "refracting_drop_count",
+    "sliding_drop_count", "slide_speed", "slide_direction_deg", "drop_magnification",
+    "drop_inverted", "stuck_drop_count", "stuck_debris_count", "artefact_radius_range",
+    "depth_corruption_mode",
+)
