@@ -100,6 +100,8 @@ class PairEvidence:
     usable: np.ndarray  # (H, W) bool: the pixel does not abstain for this pair
     flow_px: np.ndarray  # (H, W) rigid-flow magnitude
     free_space: np.ndarray  # (H, W) bool: the earlier frame saw *through* the pixel's 3D point
+    pred_var: np.ndarray  # (H, W) patch variance of the prediction (the other frame, warped)
+    seen: np.ndarray  # (H, W) bool: geometry allows a comparison (usable but for the texture)
 
 
 @dataclass(frozen=True)
@@ -192,10 +194,23 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
     kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
     both_ok = cv2.erode(both_ok.astype(np.uint8), kernel, borderValue=0).astype(bool)
     p, n = s.patch_px, s.noise_std
-    scene = _ncc(cur.texture, cur.stats, warped, PatchStats.of(warped, p), p, n)
+    pred = PatchStats.of(warped, p)
+    scene = _ncc(cur.texture, cur.stats, warped, pred, p, n)
     lens = _ncc(cur.texture, cur.stats, prev.texture, prev.stats, p, n)
-    usable = both_ok & (flow >= s.min_flow_px) & (cur.stats.var >= s.min_texture_std ** 2)
-    return PairEvidence(lens, scene, usable, flow, free_space)
+    seen = both_ok & (flow >= s.min_flow_px)
+    usable = seen & (cur.stats.var >= s.min_texture_std ** 2)
+    return PairEvidence(lens, scene, usable, flow, free_space, pred.var, seen)
+
+
+def lens_frame(position: int, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
+               pose: np.ndarray, s: LensEvidenceSettings) -> LensFrame:
+    """One frame as the evidence reads it (texture, patch statistics, depth smoothness)."""
+    tex = texture_image(rgb, s.highpass_sigma_px)
+    depth = np.asarray(depth, np.float32)
+    k3 = _SMOOTH_DEPTH_KERNEL
+    spread = cv2.dilate(depth, k3) - cv2.erode(depth, k3)
+    return LensFrame(position, tex, depth, np.asarray(valid, bool), np.asarray(pose, np.float64),
+                     PatchStats.of(tex, s.patch_px), spread <= s.occlusion_rel_tol * depth)
 
 
 def fill_rims(mask: np.ndarray, max_area_px: int) -> np.ndarray:
@@ -211,6 +226,27 @@ def fill_rims(mask: np.ndarray, max_area_px: int) -> np.ndarray:
     fill = ~touches & (area <= max_area_px)
     fill[0] = False
     return mask | fill[labels]
+
+
+def complete_mask(m: np.ndarray, s: LensEvidenceSettings) -> tuple[np.ndarray, np.ndarray]:
+    """The called mask (m ≥ threshold) with gaps narrower than the NCC's resolution closed and
+    enclosed holes filled (a drop's fixed rim around its refracting inside), and the soft
+    evidence with each filled inside raised to its rim's mean. Returns (m, mask)."""
+    called = m >= s.threshold
+    max_area = int(s.fill_max_area_fraction * m.shape[0] * m.shape[1])
+    closed = called
+    if s.rim_close_px > 1:  # gaps narrower than the NCC's own resolution do not open a rim
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (s.rim_close_px, s.rim_close_px))
+        closed = cv2.morphologyEx(called.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+    filled = fill_rims(closed, max_area)
+    new = filled & ~called
+    if new.any():  # the inside of a closed rim takes the rim's mean evidence
+        n, labels = cv2.connectedComponents(filled.astype(np.uint8), connectivity=8)
+        sums = np.bincount(labels[called], weights=m[called], minlength=n)
+        counts = np.bincount(labels[called], minlength=n)
+        rim = (sums / np.maximum(counts, 1)).astype(np.float32)
+        m = np.where(new, np.maximum(m, rim[labels]), m)
+    return m.astype(np.float32), filled
 
 
 def _logit(p: float) -> float:
@@ -240,13 +276,7 @@ class LensEvidence:
     # -- the per-frame update --------------------------------------------------------------------
     def frame(self, position: int, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
               pose: np.ndarray) -> LensFrame:
-        tex = texture_image(rgb, self.s.highpass_sigma_px)
-        depth = np.asarray(depth, np.float32)
-        k3 = _SMOOTH_DEPTH_KERNEL
-        spread = cv2.dilate(depth, k3) - cv2.erode(depth, k3)
-        return LensFrame(position, tex, depth, np.asarray(valid, bool),
-                         np.asarray(pose, np.float64), PatchStats.of(tex, self.s.patch_px),
-                         spread <= self.s.occlusion_rel_tol * depth)
+        return lens_frame(position, rgb, depth, valid, pose, self.s)
 
     def update(self, position: int, cur: LensFrame | None) -> LensMaps:
         """Decay, then add frame t's evidence and keep it as history — `cur`, given only when
@@ -297,22 +327,7 @@ class LensEvidence:
         return decided & (score <= SCENE_CONFIRMED_SCORE)
 
     def _maps(self, confirmed: np.ndarray) -> LensMaps:
-        s = self.s
-        m = _sigmoid(self.lens_log_odds)
-        called = m >= s.threshold
-        max_area = int(s.fill_max_area_fraction * self.shape[0] * self.shape[1])
-        closed = called
-        if s.rim_close_px > 1:  # gaps narrower than the NCC's own resolution do not open a rim
-            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (s.rim_close_px, s.rim_close_px))
-            closed = cv2.morphologyEx(called.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
-        filled = fill_rims(closed, max_area)
-        new = filled & ~called
-        if new.any():  # the inside of a closed rim takes the rim's mean evidence
-            n, labels = cv2.connectedComponents(filled.astype(np.uint8), connectivity=8)
-            sums = np.bincount(labels[called], weights=m[called], minlength=n)
-            counts = np.bincount(labels[called], minlength=n)
-            rim = (sums / np.maximum(counts, 1)).astype(np.float32)
-            m = np.where(new, np.maximum(m, rim[labels]), m)
+        m, filled = complete_mask(_sigmoid(self.lens_log_odds), self.s)
         untrusted = np.maximum(m, _sigmoid(self.fail_log_odds))
         return LensMaps(m, filled, untrusted.astype(np.float32), confirmed)
 
