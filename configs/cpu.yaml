@@ -16,3 +16,5 @@ densify:
 render:
   light_falloff_exponent: 0.9   # the scope's light is at the camera (not in the paper; +5 dB static-vs-clean PSNR on the ablation sequences)
   light_cosine_exponent: 0.45   # ... and lights the wall by Lambert's cos θ (irradiance cos θ / d²: half the falloff's exponent)
+refine:
+  enabled: true   # not in the paper: the offline hindsight pass (README "Hindsight pass"); online outputs in online/

@@ -25,3 +25,5 @@ decomposition:
   w_background: 0.01         # w_bg (Eq. 7)
 render:
   light_falloff_exponent: 0.0  # the paper renders stored colours (no model of the scope's light)
+refine:
+  enabled: false             # the paper's online outputs exactly (no offline hindsight pass)

@@ -3,11 +3,13 @@
 Code that has a window worth hitting on purpose calls `fault_point(name, detail)`: an atomic
 write between its temporary file and the rename (`atomic`, detail = the destination's file
 name), the ledger between its writes and COMMIT (`ledger.commit`), a SLAM checkpoint before it
-is written (`checkpoint.save`). Without `ENDOMD_FAULTS` in the environment a point is one
+is written (`checkpoint.save`), each step of the hindsight pass's re-fit (`refine.step`, detail
+= the step). Without `ENDOMD_FAULTS` in the environment a point is one
 dictionary lookup and does nothing.
 
 `ENDOMD_FAULTS` = `;`-separated rules `POINT[:DETAIL_GLOB][@N]=ACTION`:
 - `kill`: the process SIGKILLs itself there (at the N-th match in this process, default 1st);
+- `fail`: it raises `InjectedFault` there (a stage's own failure, e.g. of the hindsight pass);
 - `hold`: it writes `<ENDOMD_FAULTS_DIR>/<point>.<pid>.held` (one line: the detail) and waits
   until that file is removed, so a driver sees the window is open, acts (kills the process, fills
   the disk) and lets it go on by deleting the file.
@@ -28,6 +30,10 @@ ENV_DIR = "ENDOMD_FAULTS_DIR"
 HOLD_MAX_S = 600.0  # a forgotten hold must not keep a worker for ever
 
 
+class InjectedFault(RuntimeError):
+    """Raised by a `fail` rule."""
+
+
 @dataclass
 class _Rule:
     point: str
@@ -44,8 +50,8 @@ def _parse(text: str) -> list[_Rule]:
         where, _, action = part.partition("=")
         where, _, nth = where.partition("@")
         point, _, glob = where.partition(":")
-        if action not in ("kill", "hold"):
-            raise ValueError(f"{ENV}: {part!r}: action must be kill or hold")
+        if action not in ("kill", "hold", "fail"):
+            raise ValueError(f"{ENV}: {part!r}: action must be kill, hold or fail")
         rules.append(_Rule(point, glob or "*", int(nth or 1), action))
     return rules
 
@@ -70,6 +76,8 @@ def fault_point(name: str, detail: str = "") -> None:
         rule.fired = True
         if rule.action == "kill":
             os.kill(os.getpid(), signal.SIGKILL)
+        if rule.action == "fail":
+            raise InjectedFault(f"injected fault at {name} {detail}".strip())
         _hold(name, detail)
 
 

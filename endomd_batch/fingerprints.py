@@ -97,7 +97,17 @@ def ingest_config_hash(ingest: dict[str, Any], frames: dict[str, Any] | None) ->
 
 def slam_config_hash(config: dict[str, Any]) -> str:
     """What the SLAM's result depends on (a resolved config, model_dump in json mode): the slam
-    stage's skip test uses it."""
+    stage's skip test uses it. Of the hindsight pass only whether it runs (the SLAM's outputs
+    then go to online/); with it off the hash is what it was before the pass existed."""
+    kept = {k: v for k, v in config.items() if k not in SLAM_NEUTRAL_SECTIONS + ("refine",)}
+    if config.get("refine", {}).get("enabled"):
+        kept["refine"] = {"enabled": True}
+    return hash_json(kept)
+
+
+def refine_config_hash(config: dict[str, Any]) -> str:
+    """What the hindsight pass's result depends on: everything the SLAM's does, and its own
+    section whole."""
     return hash_json({k: v for k, v in config.items() if k not in SLAM_NEUTRAL_SECTIONS})
 
 

@@ -25,6 +25,12 @@ RENDERS_NAME = "transient_renders.h5"
 PARTS_DIR = "transient_parts"  # transient rows committed at each checkpoint, merged at the end
 CHECKPOINT_DIR = "checkpoints"
 # … by export, evaluate and report
+# … by the hindsight pass (refine): with it on, the SLAM writes its outputs (the names above,
+# but not the frame store) into ONLINE_DIR and refine writes the refined ones under the usual
+# names beside the store; its scratch and checkpoints live in REFINE_WORK_DIR
+ONLINE_DIR = "online"
+REFINE_RUN_NAME = "refine_run.json"
+REFINE_WORK_DIR = "refine_work"
 MESH_NAME = "mesh.ply"
 METRICS_NAME = "metrics.json"
 PLOTS_DIR = "plots"
@@ -44,9 +50,30 @@ STAGE_FILES: dict[str, tuple[str, ...]] = {
     "ingest": (FRAME_STORE_NAME,),
     "match": (),
     "slam": (*SLAM_REQUIRED, TRAJECTORY_GT_NAME, RUN_INFO_NAME, RENDERS_NAME, f"{MASK_DIR}/*.exr"),
+    "refine": (*SLAM_REQUIRED, TRAJECTORY_GT_NAME, RUN_INFO_NAME, RENDERS_NAME,
+               f"{MASK_DIR}/*.exr", REFINE_RUN_NAME),
     "export": (MESH_NAME,),
     "evaluate": (METRICS_NAME,),
 }
+# with refine on, the stages that also write the online result's copy in ONLINE_DIR
+_ONLINE_TOO = ("export", "evaluate")
+
+
+def stage_files(stage: str, refine: bool) -> tuple[str, ...]:
+    """The globs of the files `stage` owns, for a run with the hindsight pass on or off: with
+    it on the SLAM's go to ONLINE_DIR, and the online mesh and metrics sit there too; with it
+    off refine owns nothing."""
+    if not refine:
+        return () if stage == "refine" else STAGE_FILES[stage]
+    if stage == "slam":
+        return tuple(f"{ONLINE_DIR}/{g}" for g in STAGE_FILES[stage])
+    extra = tuple(f"{ONLINE_DIR}/{g}" for g in STAGE_FILES[stage]) if stage in _ONLINE_TOO else ()
+    return STAGE_FILES[stage] + extra
+
+
+def refine_enabled(config: dict | None) -> bool:
+    """Whether a resolved config (model_dump, json mode) runs the hindsight pass."""
+    return bool((config or {}).get("refine", {}).get("enabled", False))
 
 
 @dataclass(frozen=True)
@@ -101,6 +128,19 @@ class SequenceOutputs:
     @property
     def checkpoints(self) -> Path:
         return self.root / CHECKPOINT_DIR
+
+    @property
+    def online(self) -> SequenceOutputs:
+        """The online SLAM's outputs when the hindsight pass runs (ONLINE_DIR)."""
+        return SequenceOutputs(self.root / ONLINE_DIR)
+
+    @property
+    def refine_run(self) -> Path:
+        return self.root / REFINE_RUN_NAME
+
+    @property
+    def refine_work(self) -> Path:
+        return self.root / REFINE_WORK_DIR
 
     @property
     def mesh(self) -> Path:

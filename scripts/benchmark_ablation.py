@@ -18,6 +18,9 @@ configuration (means over sequences) and per sequence:
 
     .venv/bin/python scripts/benchmark_ablation.py --sequences 4 --frames 60
     .venv/bin/python scripts/benchmark_ablation.py --lens --clean-control --sequences 4 --frames 60
+
+With `--refine`: the hindsight pass against its clean-lens ceiling (scripts/benchmark_refine.py,
+whose options it takes).
 """
 
 from __future__ import annotations
@@ -146,6 +149,11 @@ def mask_study(out_dir: Path, store: FrameStore, gt_dir: Path, cfg) -> dict:
 
 
 def main() -> int:
+    if "--refine" in sys.argv[1:]:  # the hindsight pass vs its clean-lens ceiling
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from benchmark_refine import main as refine_main
+
+        return refine_main([a for a in sys.argv[1:] if a != "--refine"])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequences", type=int, default=4)
     ap.add_argument("--frames", type=int, default=60)

@@ -83,7 +83,8 @@ def assert_same_outputs(ref: Path, other: Path) -> int:
     checkpoints (their per-frame log has timings; what they restore is in the outputs).
     Returns how many files were compared."""
     files = compared_files(ref)
-    assert files == compared_files(other)
+    others = compared_files(other)
+    assert files == others, (sorted(set(files) - set(others)), sorted(set(others) - set(files)))
     for rel in files:
         a, b = ref / rel, other / rel
         if a.name == "frames.csv":
@@ -93,6 +94,11 @@ def assert_same_outputs(ref: Path, other: Path) -> int:
             ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
             assert {k: ja.get(k) for k in ("device", "frames")} == \
                 {k: jb.get(k) for k in ("device", "frames")}, rel
+        elif a.name == "refine_run.json":
+            # the hindsight pass's telemetry: its seconds and resume point differ by nature
+            ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
+            keep = ("status", "frames", "n_static", "n_static_online", "stats", "switches")
+            assert {k: ja.get(k) for k in keep} == {k: jb.get(k) for k in keep}, rel
         elif a.name == "metrics.json":
             ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
             ja.pop("runtime", None), jb.pop("runtime", None)

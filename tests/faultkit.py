@@ -323,7 +323,9 @@ def disk_full_during_checkpoint(work: Path, manifest: Path, mnt: Path, seq: str,
             proc.kill()
             out.stderr = proc.communicate()[1]
             return out
-        ckpts = root / seq / "checkpoints"
+        ckpts = root / seq / "online" / "checkpoints"  # the SLAM's, with the hindsight pass on
+        if not ckpts.is_dir():
+            ckpts = root / seq / "checkpoints"
         before = sorted(ckpts.glob("*.pt"))
         out.checkpoints_before = [p.name for p in before]
         free = shutil.disk_usage(mnt).free

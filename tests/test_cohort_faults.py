@@ -26,6 +26,8 @@ import pytest
 from cohortfactory import assert_same_outputs, make_dataset, write_cohort
 from faultkit import FaultyCommand, check_cohort, disk_full_during_checkpoint
 
+from endomd_batch.job.spec import STAGES
+
 pytestmark = pytest.mark.slow
 
 ENV = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", COLUMNS="200")
@@ -121,10 +123,10 @@ def test_killed_workers_resume_to_the_uninterrupted_outputs(cohort):
     assert all("temp not seen" not in k for k in kills), kills
     time.sleep(0.5)  # workers of a killed command notice within a heartbeat and exit
     chk = check_cohort(root)
-    assert chk.states == {"done"} and chk.n_jobs == 15, chk
+    assert chk.states == {"done"} and chk.n_jobs == 3 * len(STAGES), chk
     assert not chk.leftovers, chk.leftovers  # no temporary left behind
     # every job's work was done exactly once: one `ran`, or found complete after a kill
-    assert chk.n_ran + len(chk.found_done) == 15 and not chk.ran_more_than_once, chk
+    assert chk.n_ran + len(chk.found_done) == 3 * len(STAGES) and not chk.ran_more_than_once, chk
     for seq in GOOD:
         assert_same_outputs(tmp / "ref" / seq, root / seq)
 
@@ -161,7 +163,7 @@ def test_two_commands_at_once_never_run_a_job_twice(cohort):
                      " GROUP BY seq_id, stage").fetchall()
     workers = {w for (w,) in db.execute("SELECT DISTINCT worker FROM jobs")}
     db.close()
-    assert len(ran) == 15 and all(n == 1 for *_, n in ran), ran
+    assert len(ran) == 3 * len(STAGES) and all(n == 1 for *_, n in ran), ran
     assert len({w.rsplit("-", 1)[1] for w in workers}) == 2  # both commands did work
 
 

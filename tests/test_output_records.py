@@ -143,8 +143,9 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     assert ok.returncode == 0 and "0 problems" in ok.stdout, ok.stdout + ok.stderr
     shutil.copytree(seq, tmp_path / "ref")
 
-    # a truncated map (slam's) and a mesh altered in place (export's): both named, nothing run
-    ply = seq / "static_gaussians.ply"
+    # a truncated map (slam's: with the hindsight pass on, the online map is in online/) and a
+    # mesh altered in place (export's): both named, nothing run
+    ply = seq / "online" / "static_gaussians.ply"
     ply.write_bytes(ply.read_bytes()[:1000])
     with open(seq / "mesh.ply", "r+b") as fh:
         fh.seek(-8, os.SEEK_END)
@@ -161,23 +162,33 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     jobs = _jobs(root)
     assert jobs["slam"]["outcome"] == "ran"
-    assert jobs["slam"]["repair"].startswith("redone: static_gaussians.ply size 1000 B")
+    assert jobs["slam"]["repair"].startswith("redone: online/static_gaussians.ply size 1000 B")
+    assert jobs["refine"]["outcome"] == "ran"  # its input changed (frames.csv's timings)
     assert "resumed after frame 9" in jobs["slam"]["note"]  # from its checkpoint, not frame 0
     assert "redone" not in jobs["slam"]["note"]  # the repair is kept once, in its own column
     # export reruns for its new input (frames.csv's timings) and says its mesh was damaged too
     assert jobs["export"]["repair"] == "redone: mesh.ply content differs from the ledger's (same size)"
     assert jobs["ingest"]["outcome"] == "unchanged" and jobs["match"]["outcome"] == "unchanged"
-    assert "slam redone: static_gaussians.ply" in res.stderr  # the summary table's note
+    assert "slam redone: online/static_gaussians.ply" in res.stderr  # the summary's note
     assert_same_outputs(tmp_path / "ref", seq)
     assert _status(root, "--verify").returncode == 0
 
     # a transient mask gone: the checkpoint cannot give frames before it, the SLAM starts over
-    (seq / "transient" / "0002.exr").unlink()
+    (seq / "online" / "transient" / "0002.exr").unlink()
     res = _process(manifest)
     assert res.returncode == 0, res.stderr[-2000:]
     slam = _jobs(root)["slam"]
-    assert slam["repair"] == "redone: transient/0002.exr missing"
+    assert slam["repair"] == "redone: online/transient/0002.exr missing"
     assert "resumed" not in slam["note"] and "not resuming from it" in slam["note"]
+    assert_same_outputs(tmp_path / "ref", seq)
+
+    # the refined map truncated: the hindsight pass alone redoes it
+    (seq / "static_gaussians.ply").write_bytes((seq / "static_gaussians.ply").read_bytes()[:999])
+    res = _process(manifest)
+    assert res.returncode == 0, res.stderr[-2000:]
+    jobs = _jobs(root)
+    assert jobs["refine"]["repair"].startswith("redone: static_gaussians.ply size 999 B")
+    assert jobs["slam"]["outcome"] == "unchanged"
     assert_same_outputs(tmp_path / "ref", seq)
 
     # a store replaced by a stranger file of the same name: ingest rebuilds it

@@ -9,6 +9,7 @@ from endomd_batch.batch.ledger import Ledger
 from endomd_batch.batch.manifest import load_manifest
 from endomd_batch.batch.workers import parse_devices, plan_workers, usable_cores
 from endomd_batch.errors import ConfigError
+from endomd_batch.job.spec import STAGES
 
 
 def test_cpu_workers_share_the_cores_and_gpus_get_one_worker_each():
@@ -55,11 +56,17 @@ def test_stages_rerun_only_when_their_inputs_or_settings_change(tmp_path):
     assert got["export"] == ("done", "ran") and got["evaluate"] == ("done", "ran")
     assert (out / "mesh.ply").read_bytes() != mesh
     assert (out / "trajectory.txt").stat().st_mtime_ns == traj
-    # a deleted output is redone, the rest stays
+    # a deleted output is redone by the stage that wrote it, the rest stays: the refined
+    # frames.csv by the hindsight pass, the online one by the SLAM (and what reads it after)
     (out / "frames.csv").unlink()
     got = run("export.voxel_mm=1.5", "export.trunc_mm=5")
-    assert got["slam"] == ("done", "ran") and got["ingest"] == ("done", "unchanged")
+    assert got["refine"] == ("done", "ran") and got["slam"] == ("done", "unchanged")
     assert (out / "frames.csv").is_file()
+    (out / "online" / "frames.csv").unlink()
+    got = run("export.voxel_mm=1.5", "export.trunc_mm=5")
+    assert got["slam"] == ("done", "ran") and got["ingest"] == ("done", "unchanged")
+    assert got["refine"] == ("done", "ran")
+    assert (out / "online" / "frames.csv").is_file()
     # `export` rebuilds the mesh from the saved state alone (no SLAM, no ledger needed)
     from typer.testing import CliRunner
 
@@ -73,8 +80,9 @@ def test_stages_rerun_only_when_their_inputs_or_settings_change(tmp_path):
     assert (out / "mesh.ply").read_bytes() != before
     assert all((out / n).read_bytes() == b for n, b in slam_outputs.items())
     # --restart forgets the records and the SLAM's checkpoints: every stage runs again
-    (out / "checkpoints").mkdir(exist_ok=True)
-    stale = out / "checkpoints" / "999999.pt"  # newest by name: a resume would pick it first
+    # (with the hindsight pass on, the SLAM's outputs and checkpoints are in online/)
+    (out / "online" / "checkpoints").mkdir(exist_ok=True)
+    stale = out / "online" / "checkpoints" / "999999.pt"  # newest by name: a resume picks it
     stale.write_bytes(b"x")
     (o,) = run_cohort(m, log=lambda s: None, options=RunOptions(workers=1, devices="cpu",
                                                                  restart=True))
@@ -126,7 +134,7 @@ def test_workers_report_their_cpu_time_first_use_loads_and_waiting(tmp_path):
     ends = {e.stage: e for e in events if e.kind == "end"}
     assert len(ready) == 2 and all(e.cpu_s > 0 for e in ready)
     assert sorted(exits) == sorted(e.worker for e in ready)
-    assert set(ends) == {"ingest", "match", "slam", "export", "evaluate"}
+    assert set(ends) == set(STAGES)
     (busy,) = {e.worker for e in ends.values()}  # a sequence's next stage goes to its worker
     (idle,) = set(exits) - {busy}
     jobs_s = sum(e.seconds for e in ends.values())

@@ -9,6 +9,7 @@ from faultkit import ray_task_pids
 
 from endomd_batch.batch.cohort import RunOptions, run_cohort
 from endomd_batch.batch.ledger import Ledger
+from endomd_batch.job.spec import STAGES
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +43,8 @@ def test_ray_and_local_executors_give_the_same_outputs(tmp_path, ray_local):
     # every job was claimed and recorded by this driver process, under Ray slot names
     assert rows and all(r.worker.startswith("ray-cpu") for r in rows)
     assert all(r.worker.endswith(f"-{os.getpid()}") for r in rows)
-    assert len(claims) == 2 * 5 + 3  # 10 jobs once each, the missing ingest three times
+    # every job of both sequences once each, the missing sequence's ingest three times
+    assert len(claims) == 2 * len(STAGES) + 3
 
 
 def _load(path):

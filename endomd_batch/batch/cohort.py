@@ -60,7 +60,8 @@ class SequenceOutcome:
     message: str = ""
     seconds: float = 0.0
     stages: dict[str, str] = field(default_factory=dict)  # stage → "done" / "skipped"
-    repairs: list[str] = field(default_factory=list)  # "slam redone: <file> missing", this run
+    # "slam redone: <file> missing", this run; and a stage that fell back ("refine failed (…)")
+    repairs: list[str] = field(default_factory=list)
 
 
 def _dotted_to_nested(overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -208,6 +209,8 @@ def summarize(ledger: Ledger, seq_ids: list[str]) -> list[SequenceOutcome]:
         o.seconds += row.seconds or 0.0
         if row.repair and row.state in FINISHED:
             o.repairs.append(f"{row.stage} {row.repair}")
+        if row.outcome == "fallback" and row.note:  # a stage that finished on its stand-in
+            o.repairs.append(row.note)
         if row.state not in FINISHED:
             o.ok = False
             if row.state == FAILED and not o.message:

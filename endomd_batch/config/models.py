@@ -20,6 +20,7 @@ from endomd_batch.data.settings import IngestSettings
 from endomd_batch.evaluate.settings import EvaluationSettings
 from endomd_batch.export.settings import ExportSettings
 from endomd_batch.matching.settings import MatchingSettings
+from endomd_batch.refine.settings import RefineSettings
 from endomd_batch.settings_base import Section
 from endomd_batch.slam.lens_settings import LensEvidenceSettings
 from endomd_batch.slam.settings import (
@@ -52,6 +53,7 @@ __all__ = [
     "MatchingSettings",
     "MemorySettings",
     "PruneSettings",
+    "RefineSettings",
     "RenderSettings",
     "Section",
     "TrackingSettings",
@@ -73,6 +75,7 @@ class EndoMDConfig(Section):
     mapping: MappingSettings = Field(default_factory=MappingSettings)
     decomposition: DecompositionSettings = Field(default_factory=DecompositionSettings)
     checkpoint: CheckpointSettings = Field(default_factory=CheckpointSettings)
+    refine: RefineSettings = Field(default_factory=RefineSettings)
     render: RenderSettings = Field(default_factory=RenderSettings)
     field: FieldSettings = Field(default_factory=FieldSettings)
     densify: DensifySettings = Field(default_factory=DensifySettings)

@@ -23,7 +23,13 @@ from endomd_batch.evaluate.runtime import runtime_metrics
 from endomd_batch.evaluate.trajectory import associate, ate, rpe
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import read_tum
-from endomd_batch.outputs_contract import MASK_DIR, METRICS_NAME, RENDERS_NAME, SequenceOutputs
+from endomd_batch.outputs_contract import (
+    MASK_DIR,
+    METRICS_NAME,
+    ONLINE_DIR,
+    RENDERS_NAME,
+    SequenceOutputs,
+)
 
 __all__ = ["METRICS_NAME", "evaluate_sequence", "run_config"]
 SCHEMA_VERSION = 1
@@ -241,6 +247,11 @@ def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
     return _images_section(acc, len(frames), ev, lp), _transient_section(acc, tr, gt, ev)
 
 
+def sequence_name(out_dir: Path) -> str:
+    """The sequence an output folder belongs to (its online/ copy included)."""
+    return out_dir.parent.name if out_dir.name == ONLINE_DIR else out_dir.name
+
+
 def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
                       gt_dir: Path | None = None, *, store_path: Path | None = None) -> dict:
     """Evaluate one sequence output folder; writes and returns its metrics.json content.
@@ -259,7 +270,7 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
     rows = read_frames_csv(frames_path)
     metrics = {
         "schema_version": SCHEMA_VERSION,
-        "sequence": out_dir.name,
+        "sequence": sequence_name(out_dir),
         "ablation": {"memory": cfg.memory.enabled, "decomposition": cfg.decomposition.enabled},
         "trajectory": trajectory_metrics(out_dir),
     }
@@ -267,7 +278,8 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
     gt = None
     if store_path.is_file():
         with FrameStore(store_path) as store:
-            gt_dir = gt_dir if gt_dir is not None else default_gt_dir(store.attrs, out_dir.name)
+            name = sequence_name(out_dir)
+            gt_dir = gt_dir if gt_dir is not None else default_gt_dir(store.attrs, name)
             gt = load_groundtruth(gt_dir, store) if gt_dir is not None else None
             metrics["images"], metrics["transient_masks"] = image_metrics(
                 out_dir, store, cfg, gt, rows)

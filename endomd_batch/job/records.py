@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from endomd_batch.fingerprints import file_sha256
-from endomd_batch.outputs_contract import STAGE_FILES
+from endomd_batch.outputs_contract import refine_enabled, stage_files
 
 
 @dataclass(frozen=True)
@@ -45,20 +45,21 @@ class Damage:
         return f"{self.path} {self.problem}"
 
 
-def owned_files(stage: str, out_dir: Path) -> list[Path]:
-    """The files of this stage that exist in a sequence folder now, sorted."""
+def owned_files(stage: str, out_dir: Path, refine: bool = False) -> list[Path]:
+    """The files of this stage that exist in a sequence folder now, sorted (`refine`: the run
+    has the hindsight pass on, see outputs_contract.stage_files)."""
     out_dir = Path(out_dir)
     found: set[Path] = set()
-    for pattern in STAGE_FILES[stage]:
+    for pattern in stage_files(stage, refine):
         found.update(p for p in out_dir.glob(pattern) if p.is_file())
     return sorted(found)
 
 
-def record(stage: str, out_dir: Path) -> tuple[OutputRecord, ...]:
+def record(stage: str, out_dir: Path, refine: bool = False) -> tuple[OutputRecord, ...]:
     """Size and sha256 of every file the stage owns (call it after the stage wrote them)."""
     out_dir = Path(out_dir)
     return tuple(OutputRecord(p.relative_to(out_dir).as_posix(), p.stat().st_size,
-                              file_sha256(p)) for p in owned_files(stage, out_dir))
+                              file_sha256(p)) for p in owned_files(stage, out_dir, refine))
 
 
 def verify(out_dir: Path, records: Iterable[OutputRecord]) -> list[Damage]:
@@ -103,7 +104,7 @@ def stage_writes_files(stage: str, config: dict | None) -> bool:
     """Whether a finished job of `stage` run with `config` (a resolved config, model_dump in
     json mode) leaves files to record: every stage with files in the contract, except an export
     with the mesh disabled (it writes nothing and removes an earlier mesh)."""
-    if not STAGE_FILES[stage]:
+    if not stage_files(stage, refine_enabled(config)):
         return False
     if stage == "export" and config is not None:
         return bool(config.get("export", {}).get("mesh", True))

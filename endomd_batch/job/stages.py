@@ -1,4 +1,4 @@
-"""The five stages of one sequence as jobs: ingest → match → slam → export → evaluate.
+"""The six stages of one sequence as jobs: ingest → match → slam → refine → export → evaluate.
 
 A job is a JSON-able `JobSpec` (what the ledger stores and Ray ships); `execute` runs it in
 whatever process holds it and returns a `JobResult` — it never touches the ledger, and writes only
@@ -17,6 +17,7 @@ current keyframe, known only during the run; precomputing consecutive pairs was 
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,12 +28,20 @@ from endomd_batch.fingerprints import (
     hash_json,
     hash_tree_stat,
     ingest_config_hash,
+    refine_config_hash,
     slam_config_hash,
     store_hash,
 )
 from endomd_batch.job.records import Damage, describe, record, verify
 from endomd_batch.job.spec import JobResult, JobSpec, Progress, Recorded
-from endomd_batch.outputs_contract import MASK_DIR, RENDERS_NAME, SLAM_REQUIRED, SequenceOutputs
+from endomd_batch.outputs_contract import (
+    MASK_DIR,
+    ONLINE_DIR,
+    RENDERS_NAME,
+    SLAM_REQUIRED,
+    SequenceOutputs,
+    refine_enabled,
+)
 
 
 @dataclass(frozen=True)
@@ -162,9 +171,15 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
     from endomd_batch.job.slam_stage import run_slam_stage
 
     outs = SequenceOutputs(spec.out_dir)
+    refine = refine_enabled(spec.config)
+    if not refine:  # the outputs of an earlier run with the hindsight pass are no longer ours
+        shutil.rmtree(outs.online.root, ignore_errors=True)
+        shutil.rmtree(outs.refine_work, ignore_errors=True)
+        outs.refine_run.unlink(missing_ok=True)
+    slam_dir = outs.online if refine else outs
     ih = _store_hash(outs.frame_store)
     ch = slam_config_hash(spec.config)
-    required = [outs.root / name for name in SLAM_REQUIRED]
+    required = [slam_dir.root / name for name in SLAM_REQUIRED]
     unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
@@ -172,9 +187,10 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
     drop_damaged_cache(_cache_path(cfg, outs.frame_store))
     # a rerun after an interruption, or of a finished run whose outputs were damaged, continues
     # from the newest checkpoint; --force/--restart starts afresh
-    transient_damaged = any(d.path == RENDERS_NAME or d.path.startswith(f"{MASK_DIR}/")
-                            for d in damage)
-    res = run_slam_stage(outs.frame_store, outs.root, cfg, resume=not spec.force,
+    prefix = f"{ONLINE_DIR}/" if refine else ""
+    transient_damaged = any(d.path == f"{prefix}{RENDERS_NAME}"
+                            or d.path.startswith(f"{prefix}{MASK_DIR}/") for d in damage)
+    res = run_slam_stage(outs.frame_store, slam_dir.root, cfg, resume=not spec.force,
                          progress=None if progress is None else (lambda d, n, _log: progress(d, n)),
                          transient_intact=not transient_damaged)
     resumed = "" if res.resumed_from is None else f"resumed after frame {res.resumed_from}; "
@@ -185,11 +201,48 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
                  _repair(damage))
 
 
+def _run_refine(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    """The hindsight pass; when it fails the online outputs are exported in its place (copied
+    to the usual names) and the failure is noted, so the job's later stages still run and
+    nothing is lost. A failed pass is retried by the next run (its config hash is not kept)."""
+    from endomd_batch.job.refine_stage import online_inputs, publish_online, run_refine_stage
+
+    if not refine_enabled(spec.config):
+        return _Done("ran", None, None, note="refine disabled (refine.enabled: false)")
+    outs = SequenceOutputs(spec.out_dir)
+    ih = hash_json([_store_hash(outs.frame_store), hash_files(online_inputs(outs.online)),
+                    hash_tree_stat(outs.online.masks)])
+    ch = refine_config_hash(spec.config)
+    required = [outs.root / name for name in SLAM_REQUIRED]
+    unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
+    if unchanged:
+        return _Done("unchanged", ih, ch)
+    cfg = _config(spec, device)
+    try:
+        res = run_refine_stage(outs.frame_store, outs.root, cfg, resume=not spec.force,
+                               progress=None if progress is None else
+                               (lambda _phase, d, n: progress(d, n)))
+    except Exception as exc:
+        reason = describe_error(exc, spec.out_dir)
+        publish_online(outs, reason)
+        return _Done("fallback", ih, None, note=f"refine failed ({reason}); the online outputs "
+                     "are exported instead", repair=_repair(damage))
+    st = res.stats
+    resumed = "" if res.resumed_from is None else f"resumed at step {res.resumed_from}; "
+    return _Done("ran", ih, ch, res.n_frames,
+                 f"{resumed}{st['pruned_unsupported']} unsupported Gaussians pruned, "
+                 f"{st['poses_refined']} poses refined, {res.n_static} Gaussians",
+                 _repair(damage))
+
+
 def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
     from endomd_batch.export.mesh import export_mesh
 
     outs = SequenceOutputs(spec.out_dir)
-    ih = hash_json([_store_hash(outs.frame_store), hash_files(outs.slam_inputs_of_export)])
+    inputs = outs.slam_inputs_of_export
+    if refine_enabled(spec.config):
+        inputs = inputs + outs.online.slam_inputs_of_export
+    ih = hash_json([_store_hash(outs.frame_store), hash_files(inputs)])
     ch = hash_json({"export": spec.config["export"], "render": spec.config["render"]})
     cfg = _config(spec)
     if not cfg.export.mesh:
@@ -203,8 +256,11 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
     if unchanged:
         return _Done("unchanged", ih, ch)
     res = export_mesh(outs.root, outs.frame_store, cfg, device)
-    return _Done("ran", ih, ch, note=f"mesh: {res.n_views} views, {res.n_triangles} triangles",
-                 repair=_repair(damage))
+    note = f"mesh: {res.n_views} views, {res.n_triangles} triangles"
+    if refine_enabled(spec.config) and outs.online.is_sequence_output():
+        online = export_mesh(outs.online.root, outs.frame_store, cfg, device)
+        note += f"; online mesh: {online.n_triangles} triangles"
+    return _Done("ran", ih, ch, note=note, repair=_repair(damage))
 
 
 def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
@@ -213,17 +269,24 @@ def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | Non
     outs = SequenceOutputs(spec.out_dir)
     gt = Path(spec.gt_dir) if spec.gt_dir else None
     inputs = outs.slam_inputs_of_export + [outs.trajectory_gt, outs.mesh]
-    ih = hash_json([hash_files(inputs), hash_tree_stat(outs.masks), hash_tree_stat(gt)])
+    trees = [hash_tree_stat(outs.masks), hash_tree_stat(gt)]
+    online = refine_enabled(spec.config) and outs.online.is_sequence_output()
+    if online:
+        inputs += outs.online.slam_inputs_of_export + [outs.online.mesh]
+        trees.append(hash_tree_stat(outs.online.masks))
+    ih = hash_json([hash_files(inputs), *trees])
     ch = hash_json({k: v for k, v in spec.config.items() if k != "device"})
     unchanged, damage = _check(recorded, ih, ch, outs.root, [outs.metrics], spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
     evaluate_sequence(outs.root, _config(spec), gt)
+    if online:  # the same figures for the online result, beside it
+        evaluate_sequence(outs.online.root, _config(spec), gt, store_path=outs.frame_store)
     return _Done("ran", ih, ch, repair=_repair(damage))
 
 
 _RUNNERS = {"ingest": _run_ingest, "match": _run_match, "slam": _run_slam,
-            "export": _run_export, "evaluate": _run_evaluate}
+            "refine": _run_refine, "export": _run_export, "evaluate": _run_evaluate}
 
 
 _DISK_FULL = ("No space left on device", "File too large", "Disk quota exceeded",
@@ -270,7 +333,7 @@ def execute(spec: JobSpec, device: str, recorded: dict | None = None,
         # unchanged: the recorded files were just verified, no need to hash them twice; a ledger
         # from before output records gets them now
         outputs = rec.outputs if done.outcome == "unchanged" and rec.outputs else \
-            record(spec.stage, out)
+            record(spec.stage, out, refine_enabled(spec.config))
     except Exception as exc:  # the job fails alone; the worker lives on for the next one
         return JobResult(spec.seq_id, spec.stage, "failed", "error", time.perf_counter() - t0,
                          note=describe_error(exc, spec.out_dir))

@@ -36,6 +36,7 @@ from endomd_batch.outputs_contract import (
 )
 from endomd_batch.report.assets import PLOTLY_JS, write_plotly_js
 from endomd_batch.report.failures import SequenceState, ledger_states
+from endomd_batch.report.refine import refine_section
 from endomd_batch.report.thumbnails import VIEWS, write_thumbnails
 
 __all__ = ["REPORT_DIR", "sequence_page", "write_report"]
@@ -54,7 +55,8 @@ img{max-width:100%;border:1px solid #ddd;margin:0.3em 0}
 td.thumbs img{width:96px;max-width:none;margin:0 1px;border:0;vertical-align:middle}
 tr.failed td{background:#fff4f4}td.error{color:#a40000;text-align:left;font-size:0.85em;
 max-width:60em}.formula{font-family:ui-monospace,Menlo,Consolas,monospace;background:#f6f6f6;
-padding:0.4em 0.6em;display:inline-block}
+padding:0.4em 0.6em;display:inline-block}p.error{color:#a40000}td.better{color:#0a6b0a}
+td.worse{color:#a40000}
 """
 
 
@@ -296,7 +298,8 @@ def sequence_page(seq_dir: Path, page_dir: Path, state: SequenceState | None = N
     failed = (f'<p class="error"><b>{"FAILED" if state.failed else "Not finished"}</b> — '
               f"{html.escape(state.message)}</p>" if state is not None else "")
     body = (f'<p><a href="../index.html">← cohort</a></p><h1>Sequence {sid}</h1>\n' + failed
-            + view + colours_note(cfg) + lens + "<h2>Figures</h2>" + "\n".join(figs)
+            + view + refine_section(seq_dir) + colours_note(cfg) + lens + "<h2>Figures</h2>"
+            + "\n".join(figs)
             + "<h2>Metrics</h2>" + _metrics_table(m)
             + '<p class="note">All figures: <code>metrics.json</code> in the sequence folder.</p>')
     page = page_dir / "index.html"

@@ -25,7 +25,7 @@ import torch
 from endomd_batch.errors import InputError
 from endomd_batch.splat.settings import FieldSettings
 
-_LR_KEY = {
+LR_KEYS = {
     "means": "lr_means_mm",
     "log_scales": "lr_log_scales",
     "quats": "lr_quats",
@@ -89,7 +89,7 @@ class GaussianField:
         s = self.settings
         self.optimizer = torch.optim.Adam(
             [
-                {"params": [p], "lr": getattr(s, _LR_KEY[name]) if name in _LR_KEY else 0.0,
+                {"params": [p], "lr": getattr(s, LR_KEYS[name]) if name in LR_KEYS else 0.0,
                  "name": name}
                 for name, p in self.params.items()
             ],

@@ -1,0 +1,1 @@
+"""The offline hindsight pass between slam and export (README "Hindsight pass")."""
