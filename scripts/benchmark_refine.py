@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -51,6 +52,7 @@ from endomd_batch.job.slam_stage import run_slam_stage  # noqa: E402
 from endomd_batch.outputs_contract import SequenceOutputs  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+SWITCHES = ("masks", "trajectory", "map")
 NEAR_CAMERA_MM = 25.0  # true surface this close to a camera centre counts for completeness
 COMPLETE_MM = 1.0
 
@@ -98,6 +100,31 @@ def score(out_dir: Path, store_path: Path, gt_dir: Path, cfg, clean_lens: bool) 
             "called": study["called"], "_psnr_in_own": study["psnr_in"]}
 
 
+def iou_films_ignored(out_dir: Path, store_path: Path, gt_dir: Path, nofilm_gt: Path) -> float:
+    """Mask IoU on non-flush frames with the films' own pixels left out of the count (neither
+    true nor false): a film changes contrast by a few % and moves with nothing, so no motion
+    cue can call it; this is the figure for the artefacts motion can tell."""
+    from endomd_batch.evaluate.groundtruth import load_groundtruth
+    from endomd_batch.export.exr import mask_name, read_exr_channels
+
+    tp = fp = fn = 0
+    with FrameStore(store_path) as store:
+        gt, nf = load_groundtruth(gt_dir, store), load_groundtruth(nofilm_gt, store)
+        for i in (int(i) for i in store.frame_index):
+            if gt.labels.get(i, {}).get("flush", 0.0) > 0.5:
+                continue
+            exr = SequenceOutputs(out_dir).masks / mask_name(i)
+            if not exr.is_file():
+                continue
+            pred = read_exr_channels(exr)["Y"] >= 0.5
+            truth, rest = gt.transient(i), nf.transient(i)
+            keep = ~(truth & ~rest)  # not a film-only pixel
+            tp += int((pred & rest & keep).sum())
+            fp += int((pred & ~truth).sum())
+            fn += int((~pred & rest).sum())
+    return tp / max(tp + fp + fn, 1)
+
+
 def psnr_under_masks(out_dir: Path, store_path: Path, gt_dir: Path, cfg, masks_gt: Path) -> float:
     """Static-vs-clean PSNR of `out_dir`'s map under the *degraded* sequence's true masks (the
     ceiling is scored under the same pixels as the run it bounds)."""
@@ -115,6 +142,12 @@ def run_pair(args, name: str, spec: SynthSpec, console: Console) -> list[dict]:
     cfg = load_config(args.config, list(args.overrides))
     cfg_off = load_config(args.config, list(args.overrides) + ["decomposition.enabled=false"])
     gt_deg = data / "groundtruth" / name
+    nofilm = None
+    if spec.film_count:  # the same sequence without its films: their pixels, by difference
+        nf = spec.model_copy(update={"name": f"{name}_nofilm", "film_count": 0})
+        if not (data / "groundtruth" / nf.name).is_dir():
+            generate_sequence(data, nf)
+        nofilm = data / "groundtruth" / nf.name
     for sp, runs in ((spec, ("full", "dec-off")), (control, ("full",))):
         store = work / f"{sp.name}.h5"
         ingest_sequence(data / sp.name, store, cfg.ingest, sequence_id=sp.name)
@@ -124,22 +157,40 @@ def run_pair(args, name: str, spec: SynthSpec, console: Console) -> list[dict]:
             c = cfg if run == "full" else cfg_off
             out = work / "out" / run / sp.name
             t0 = time.process_time()
-            run_slam_stage(store, out / "online", c, resume=False)
-            slam_s = time.process_time() - t0
+            done = out / "online" / "slam_seconds.txt"
+            if args.reuse_online and done.is_file():  # iterate on the pass alone
+                slam_s = float(done.read_text())
+            else:
+                run_slam_stage(store, out / "online", c, resume=False)
+                slam_s = time.process_time() - t0
+                done.write_text(f"{slam_s}\n")
             kinds = [("online", out / "online")]
             refine_s = None
+            refine_s: dict[str, float] = {}
             if run == "full":
                 t0 = time.process_time()
                 run_refine_stage(store, out, c, resume=False)
-                refine_s = time.process_time() - t0
+                refine_s["refined"] = time.process_time() - t0
                 kinds.append(("refined", out))
+                for switch in (SWITCHES if args.switches and not clean else ()):
+                    alone = work / "out" / f"only-{switch}" / sp.name
+                    if not (alone / "online").is_dir():
+                        shutil.copytree(out / "online", alone / "online")
+                    cs = load_config(args.config, list(args.overrides) + [
+                        f"refine.{k}={str(k == switch).lower()}" for k in SWITCHES])
+                    t0 = time.process_time()
+                    run_refine_stage(store, alone, cs, resume=False)
+                    refine_s[f"{switch} only"] = time.process_time() - t0
+                    kinds.append((f"{switch} only", alone))
             for kind, d in kinds:
                 label = ("ceiling " if clean else "") + (kind if run == "full" else "dec-off")
                 row = {"sequence": name, "run": label, "slam_cpu_s": slam_s,
-                       "refine_cpu_s": refine_s if kind == "refined" else None,
+                       "refine_cpu_s": refine_s.get(kind),
                        **score(d, store, gt, c, clean)}
                 row["psnr_in"] = (psnr_under_masks(d, store, gt, c, gt_deg) if clean
                                   else row["_psnr_in_own"])
+                row["iou_nofilm"] = (None if clean or nofilm is None
+                                     else iou_films_ignored(d, store, gt, nofilm))
                 rows.append(row)
                 console.print(f"{name} {label}: " + ", ".join(
                     f"{k}={v:.3f}" for k, v in row.items() if isinstance(v, float)))
@@ -148,7 +199,7 @@ def run_pair(args, name: str, spec: SynthSpec, console: Console) -> list[dict]:
 
 COLS = [("static_psnr", "static PSNR"), ("psnr_in", "PSNR under masks"), ("ate", "ATE mm"),
         ("mesh_acc", "mesh acc mm"), ("mesh_complete", "complete"), ("floaters", "floaters"),
-        ("iou", "IoU"), ("iou_first8", "IoU ≤8"), ("called", "called"),
+        ("iou", "IoU"), ("iou_nofilm", "IoU films ignored"), ("iou_first8", "IoU ≤8"), ("called", "called"),
         ("slam_cpu_s", "SLAM cpu s"), ("refine_cpu_s", "refine cpu s")]
 
 
@@ -165,6 +216,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/endomd-refine"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--switches", action="store_true",
+                    help="also each of refine.masks, refine.trajectory, refine.map alone")
+    ap.add_argument("--reuse-online", action="store_true",
+                    help="keep the online SLAM outputs of an earlier run in --work (same "
+                    "config): only the hindsight pass and the scoring run again")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     console = Console(width=220)

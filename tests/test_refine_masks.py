@@ -165,10 +165,11 @@ def test_scene_depth_takes_the_map_where_the_frame_reads_near_or_nothing():
     valid = np.array([[True, True, False, True]])
     map_depth = np.full((1, 4), 20.0, np.float32)
     alpha = np.ones((1, 4), np.float32)
-    d, v = scene_depth(depth, valid, map_depth, alpha, 0.2)
+    d, v, near = scene_depth(depth, valid, map_depth, alpha, 0.2)
     np.testing.assert_allclose(d, [[20.0, 20.0, 20.0, 19.5]])
-    assert v.all()
+    assert v.all() and near.tolist() == [[False, True, False, False]]
     # where the map has nothing, the frame's own reading stands
-    d, v = scene_depth(depth, valid, map_depth, np.zeros((1, 4), np.float32), 0.2)
+    d, v, near = scene_depth(depth, valid, map_depth, np.zeros((1, 4), np.float32), 0.2)
+    assert not near.any()
     np.testing.assert_allclose(d, depth)
     assert v.tolist() == valid.tolist()

@@ -10,6 +10,7 @@ result. Every output is written atomically.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -23,7 +24,7 @@ import torch
 
 from endomd_batch.atomic import write_bytes_atomic, write_text_atomic
 from endomd_batch.config import EndoMDConfig, config_to_yaml
-from endomd_batch.data.framestore import FrameStore
+from endomd_batch.data.framestore import Frame, FrameStore
 from endomd_batch.device import resolve_device
 from endomd_batch.export.exr import mask_name, read_exr_channels, write_alpha_exr
 from endomd_batch.export.frames_csv import read_frames_csv
@@ -31,6 +32,7 @@ from endomd_batch.export.tum import read_tum, write_tum
 from endomd_batch.faults import fault_point
 from endomd_batch.fingerprints import hash_files, hash_json, refine_config_hash, store_hash
 from endomd_batch.outputs_contract import SequenceOutputs
+from endomd_batch.refine.depth_trust import DepthUntrusted
 from endomd_batch.refine.evidence import evidence_frame, scene_depth
 from endomd_batch.refine.masks import MaskFrame, decide_masks
 from endomd_batch.refine.refit import Refit, carry_corrections, refit_field_settings
@@ -90,8 +92,9 @@ def _run_masks(store: FrameStore, cfg: EndoMDConfig, outs: SequenceOutputs, pose
         def build(pos: int):
             f = store.frame(pos)
             r = renderer(poses[pos])
-            depth, valid = scene_depth(f.depth, f.valid, r.depth, r.alpha,
-                                       cfg.refine.depth_disagree_rel)
+            depth, valid, near = scene_depth(f.depth, f.valid, r.depth, r.alpha,
+                                             cfg.refine.depth_disagree_rel)
+            untrusted.put(pos, near)
             return evidence_frame(pos, f.rgb, depth, valid, poses[pos], le)
 
         def emit(mf: MaskFrame) -> None:
@@ -99,8 +102,9 @@ def _run_masks(store: FrameStore, cfg: EndoMDConfig, outs: SequenceOutputs, pose
                             mf.mask.astype(np.float32), mf.lens)
             decided.add(mf.position)
 
-        decide_masks(reliable, build, store.K, shape, le, cfg.refine, work / "evidence.h5", emit,
-                     None if progress is None else (lambda d, n: progress("masks", d, n)))
+        with DepthUntrusted.create(work / DepthUntrusted.NAME, len(store), shape) as untrusted:
+            decide_masks(reliable, build, store.K, shape, le, cfg.refine, work / "evidence.h5",
+                         emit, None if progress is None else (lambda d, n: progress("masks", d, n)))
     # the frames no evidence could decide (gate closed) keep the online masks
     for pos in range(len(store)):
         if pos in decided:
@@ -218,13 +222,21 @@ def run_refine_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
         resumed = _resume(work, tag, refit) if resume else None
         mask_of = lambda pos: _final_mask(outs, int(store.frame_index[pos]), shape)  # noqa: E731
         n = len(store)
+        untrusted = DepthUntrusted.open(work / DepthUntrusted.NAME)
+
+        def frame_of(pos: int) -> Frame:
+            f = store.frame(pos)
+            if untrusted is None:
+                return f
+            return dataclasses.replace(f, valid=f.valid & ~untrusted.get(pos))
+
         if resumed is None and cfg.refine.map:
-            refit.prune_unsupported(lambda: iter(store), mask_of)
+            refit.prune_unsupported(lambda: (frame_of(p) for p in range(n)), mask_of)
         total = refit.schedule_length()
         every = cfg.refine.checkpoint_every_frames
         while refit.next < total:
             fault_point("refine.step", str(refit.next))  # fault-injection tests
-            refit.step(store.frame, mask_of)
+            refit.step(frame_of, mask_of)
             if progress is not None:
                 progress("refit", refit.next, total)
             if every and refit.next % every == 0 and refit.next < total:
@@ -233,6 +245,8 @@ def run_refine_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
                                                                          reliable), refit, {
             "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - t_cpu,
             "frames": n, "resumed_from": resumed})
+        if untrusted is not None:
+            untrusted.close()
     shutil.rmtree(work, ignore_errors=True)
     return RefineStageResult(outs.root, n, time.perf_counter() - t0, len(refit.field), stats,
                              resumed)

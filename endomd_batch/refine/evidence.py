@@ -46,24 +46,50 @@ class EvidenceFrame:
 
 
 def scene_depth(depth: np.ndarray, valid: np.ndarray, map_depth: np.ndarray | None,
-                map_alpha: np.ndarray | None, rel: float) -> tuple[np.ndarray, np.ndarray]:
+                map_alpha: np.ndarray | None, rel: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The depth the scene hypothesis uses: the frame's own, replaced by the map's render where
     the frame has none or reads nearer than the map by more than `rel` of the map's depth (an
-    artefact on the lens reads near-lens depth or none; the tissue is where the map is)."""
+    artefact on the lens reads near-lens depth or none; the tissue is where the map is).
+    Returns (depth, valid, near): `near` marks the frame's spuriously near readings."""
     depth = np.asarray(depth, np.float32)
     valid = np.asarray(valid, bool)
     if map_depth is None:
-        return depth, valid
+        return depth, valid, np.zeros_like(valid)
     have_map = (map_alpha >= 0.5) & (map_depth > 0)
     near = valid & have_map & (depth < (1.0 - rel) * map_depth)
     use_map = have_map & (~valid | near)
-    return np.where(use_map, map_depth, depth).astype(np.float32), valid | use_map
+    return np.where(use_map, map_depth, depth).astype(np.float32), valid | use_map, near
+
+
+PIXEL_PATCH_PX = 3  # the pixel-scale comparison's window
+
+
+def pixel_score(cur_tex: np.ndarray, other_tex: np.ndarray, warped: np.ndarray,
+                noise_std: float) -> tuple[np.ndarray, np.ndarray]:
+    """(score in [−1, 1], decisive) of the two hypotheses at the scale of a pixel: the mean
+    squared texture difference over a 3×3 window against the other frame at the same pixel
+    (lens) and against its rigid-flow warp (scene). A 7-px NCC patch centred just outside an
+    artefact is dominated by the artefact's fixed texture and votes lens; the pixel's own 3×3
+    neighbourhood follows the tissue and votes scene, so the halo of half a patch is trimmed.
+    Decisive where one hypothesis explains the window within noise and the other does not."""
+    k = (PIXEL_PATCH_PX, PIXEL_PATCH_PX)
+    e_lens = cv2.boxFilter((cur_tex - other_tex) ** 2, cv2.CV_32F, k,
+                           borderType=cv2.BORDER_REFLECT)
+    e_scene = cv2.boxFilter((cur_tex - warped) ** 2, cv2.CV_32F, k,
+                            borderType=cv2.BORDER_REFLECT)
+    n2 = np.float32(2.0 * noise_std ** 2)  # a difference of two noisy frames: 2σ²
+    lo, hi = np.minimum(e_lens, e_scene), np.maximum(e_lens, e_scene)
+    decisive = (lo <= 2.0 * n2) & (hi >= 4.0 * lo + 4.0 * n2)
+    score = ((e_scene - e_lens) / (e_scene + e_lens + n2)).astype(np.float32)
+    return score, decisive
 
 
 def frame_score(cur: EvidenceFrame, others: list[EvidenceFrame], K: np.ndarray,
                 s: LensEvidenceSettings, flat_ratio: float) -> np.ndarray:
     """(H, W) float32 in [−1, 1]: the mean over the decisive comparisons of (NCC_lens −
-    NCC_scene)/scale, a flat-over-texture comparison counting +1; 0 where none decides."""
+    NCC_scene)/scale, a flat-over-texture comparison counting +1, and the pixel-scale
+    comparison (`pixel_score`); 0 where none decides."""
     h, w = cur.lens.depth.shape
     score_sum = np.zeros((h, w), np.float32)
     n_dec = np.zeros((h, w), np.int32)
@@ -79,8 +105,10 @@ def frame_score(cur: EvidenceFrame, others: list[EvidenceFrame], K: np.ndarray,
                 & (ev.pred_var >= flat_ratio * (cur.lens.stats.var + noise2))
                 & (o.lens.stats.var < tex2) & ~o.saturated)
         diff = np.where(flat, np.float32(1.0), np.where(decisive, diff, np.float32(0.0)))
-        score_sum += diff
-        n_dec += decisive | flat
+        px, px_dec = pixel_score(cur.lens.texture, o.lens.texture, ev.warped, s.noise_std)
+        px_dec &= ev.seen & ~flat
+        score_sum += diff + np.where(px_dec, px, np.float32(0.0))
+        n_dec += (decisive | flat).astype(np.int32) + px_dec
     return np.where(n_dec > 0, score_sum / np.maximum(n_dec, 1), 0.0).astype(np.float32)
 
 

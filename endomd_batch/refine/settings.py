@@ -92,9 +92,11 @@ class RefineSettings(Section):
         4, ge=0, description="Adam steps of a frame's pose correction against the map."
     )
     pose_downsample: int = Field(
-        2, ge=1, le=8,
-        description="The pose correction renders at 1/this resolution: its residual is smooth "
-        "at that scale (sub-pixel corrections of a smooth wall), and a render costs ~this² less.",
+        1, ge=1, le=8,
+        description="The pose correction renders at 1/this resolution (a render costs ~this² "
+        "less); at 2 the corrections were measured to lose their gain (ATE 0.095 → 0.103 mm on a "
+        "40-frame sequence whose online ATE was 0.099 mm): its sub-pixel corrections need the "
+        "full-resolution texture.",
     )
     pose_lr_rad: float = Field(
         2e-4, gt=0.0,

@@ -102,6 +102,7 @@ class PairEvidence:
     free_space: np.ndarray  # (H, W) bool: the earlier frame saw *through* the pixel's 3D point
     pred_var: np.ndarray  # (H, W) patch variance of the prediction (the other frame, warped)
     seen: np.ndarray  # (H, W) bool: geometry allows a comparison (usable but for the texture)
+    warped: np.ndarray  # (H, W) the other frame's texture warped by the rigid flow
 
 
 @dataclass(frozen=True)
@@ -199,7 +200,7 @@ def pair_evidence(cur: LensFrame, prev: LensFrame, K: np.ndarray, s: LensEvidenc
     lens = _ncc(cur.texture, cur.stats, prev.texture, prev.stats, p, n)
     seen = both_ok & (flow >= s.min_flow_px)
     usable = seen & (cur.stats.var >= s.min_texture_std ** 2)
-    return PairEvidence(lens, scene, usable, flow, free_space, pred.var, seen)
+    return PairEvidence(lens, scene, usable, flow, free_space, pred.var, seen, warped)
 
 
 def lens_frame(position: int, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray,
