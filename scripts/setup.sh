@@ -47,10 +47,10 @@ fi
 if ! "$VPY" -c "import torch" 2>/dev/null; then
   if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then
     echo "setup: NVIDIA GPU found; installing torch ${ENDOMD_TORCH_SPEC:-torch==2.13.0} (CUDA build)" >&2
-    "$VPY" -m pip install --quiet "${ENDOMD_TORCH_SPEC:-torch==2.13.0}"
+    "$VPY" -m pip install --quiet "${ENDOMD_TORCH_SPEC:-torch==2.13.0}" numpy
   else
     echo "setup: no GPU; installing the CPU build of torch" >&2
-    "$VPY" -m pip install --quiet ${ENDOMD_TORCH_SPEC:-torch==2.13.0}
+    "$VPY" -m pip install --quiet ${ENDOMD_TORCH_SPEC:-torch==2.13.0} numpy
     if "$VPY" -c "import torch, sys; sys.exit(0 if torch.version.cuda is None else 1)"; then :; else
       echo "setup: warning: the torch that was installed is a CUDA build; on a CPU-only machine" \
            "install a CPU wheel first (ENDOMD_TORCH_SPEC=... or pip install into .venv)" >&2

@@ -254,3 +254,29 @@ def test_summary_of_a_root_without_metrics_is_an_input_error(tmp_path):
 
     with pytest.raises(InputError, match="run evaluate first"):
         write_summary(tmp_path)
+
+
+def test_a_killed_summary_write_leaves_no_temporary_behind_the_next(tmp_path):
+    """A kill between the temporary and the rename leaves `.summary.csv.*.part.csv`; the next
+    summary write removes it once it is stale, and a fresh one (another command writing at the
+    same moment) stays."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    _write_metrics(tmp_path, "a", 1.0, 20.0)
+    env = dict(os.environ, ENDOMD_FAULTS="atomic:summary.csv=kill")
+    code = ("import sys; from endomd_batch.evaluate.summary import write_summary; "
+            "write_summary(sys.argv[1])")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, timeout=120)
+    assert res.returncode == -signal.SIGKILL
+    (left,) = tmp_path.glob(".summary.csv.*.part*")
+    fresh = tmp_path / ".summary.csv.other.part.csv"
+    fresh.write_text("in progress")
+    old = time.time() - 3600
+    os.utime(left, (old, old))
+    write_summary(tmp_path)
+    assert not left.exists() and fresh.exists()
+    assert (tmp_path / "summary.csv").is_file()

@@ -141,6 +141,11 @@ def test_damaged_outputs_are_found_and_redone_by_their_stage(tmp_path):
     assert first.returncode == 0, first.stderr[-2000:]
     ok = _status(root, "--verify")
     assert ok.returncode == 0 and "0 problems" in ok.stdout, ok.stdout + ok.stderr
+    # the manifest `process` took is accepted for its output root
+    by_manifest = _status(manifest, "--verify")
+    assert by_manifest.returncode == 0 and by_manifest.stdout == ok.stdout, by_manifest.stderr
+    table = _status(manifest)
+    assert table.returncode == 0 and "refine" in table.stdout, table.stderr
     shutil.copytree(seq, tmp_path / "ref")
 
     # a truncated map (slam's: with the hindsight pass on, the online map is in online/) and a

@@ -82,8 +82,12 @@ class CohortDisplay:
                     self.frames[ev.seq_id] = ev.total
                 self._overall()
         elif ev.kind == "end":
-            what = ev.outcome if ev.state in ("done", "skipped") else ev.state
+            finished = ev.state in ("done", "skipped")
+            what = ev.outcome if finished else ev.state
             self.progress.update(t, description=f"{ev.seq_id} · {ev.stage} {what}")
+            task = next(x for x in self.progress.tasks if x.id == t)
+            if finished and task.total:  # a finished stage's bar is full, not "0/80 0%"
+                self.progress.update(t, completed=task.total)
             if ev.state == "failed":
                 self.failed.add(ev.seq_id)
             if ev.stage == "ingest" and ev.done:

@@ -23,13 +23,24 @@ def _when(t: float | None) -> str:
     return "" if t is None else time.strftime("%m-%d %H:%M:%S", time.localtime(t))
 
 
+def resolve_output_root(path: Path) -> Path:
+    """A cohort's output root, or the manifest `process` takes (its output_root)."""
+    if path.is_file() and path.suffix.lower() in (".yaml", ".yml"):
+        from endomd_batch.batch.manifest import load_manifest
+
+        return Path(load_manifest(path).output_root)
+    return path
+
+
 def status(
-    output_root: Path = typer.Argument(..., help="A cohort's output root (holds ledger.sqlite)."),
+    output_root: Path = typer.Argument(..., help="A cohort's output root (holds ledger.sqlite), "
+                                       "or its manifest."),
     verify: bool = typer.Option(
         False, "--verify", help="Check every finished job's files (size, sha256) against the "
         "ledger instead; runs nothing. Exit 1 when a file is missing or differs."),
 ) -> None:
     """Every job of the cohort: state, attempts, worker, device, times, errors."""
+    output_root = resolve_output_root(output_root)
     if verify:
         _verify(output_root)
         return

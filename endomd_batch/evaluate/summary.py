@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -154,6 +155,23 @@ def table2(rows: list[dict]) -> Table:
     return t
 
 
+STALE_TEMPORARY_S = 60.0  # a few kB written and fsynced: a temporary this old was left by a kill
+
+
+def sweep_stale_temporaries(folder: Path, name: str) -> int:
+    """Remove the temporaries of `folder/name` (atomic.py's `.<name>.*.part*`) that a killed
+    writer left; a younger one may be another command's write in progress and stays."""
+    n = 0
+    for p in folder.glob(f".{name}.*.part*"):
+        try:
+            if time.time() - p.stat().st_mtime > STALE_TEMPORARY_S:
+                p.unlink()
+                n += 1
+        except FileNotFoundError:
+            continue
+    return n
+
+
 def write_summary(output_root: Path) -> Table:
     """Write `<output_root>/summary.csv` from every sequence's metrics.json; return Table 1
     (a rich Table; for an ablation cohort the caller may also print `table2(summary_rows(...))`)."""
@@ -162,5 +180,6 @@ def write_summary(output_root: Path) -> Table:
     if not rows:
         raise InputError(f"no */{METRICS_NAME} under the output root: run evaluate first",
                          output_root)
+    sweep_stale_temporaries(output_root, SUMMARY_NAME)
     write_text_atomic(output_root / SUMMARY_NAME, format_summary_csv(rows))
     return table1(rows, title=f"{output_root.name}: {len(rows)} sequences")
