@@ -83,13 +83,13 @@ def test_a_failing_refine_keeps_the_online_outputs_exported(cohort, tmp_path):
 def test_a_sigkill_during_refine_resumes_to_the_uninterrupted_outputs(cohort, tmp_path):
     manifest = write_cohort(tmp_path, cohort / "data", [SEQ], out="out",
                             extra={"overrides": FAST})
-    res = _process(manifest, fault_env("refine.step@10=kill", tmp_path / "flags"))
+    res = _process(manifest, fault_env("refine.step@7=kill", tmp_path / "flags"))
     assert res.returncode != 0
     seq = tmp_path / "out" / SEQ
-    assert list((seq / "refine_work" / "checkpoints").glob("*.pt"))  # one at step 8
+    assert list((seq / "refine_work" / "checkpoints").glob("*.pt"))  # one at step 4
     res = _process(manifest, fault_env(None, tmp_path / "flags"))
     assert res.returncode == 0, res.stderr[-2000:]
-    assert "resumed at step 8" in _job(tmp_path / "out", "refine")["note"]
+    assert "resumed at step 4" in _job(tmp_path / "out", "refine")["note"]
     assert_same_outputs(cohort / "ref" / SEQ, seq)
 
 

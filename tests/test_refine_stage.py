@@ -77,7 +77,9 @@ def test_refine_writes_the_refined_outputs_and_keeps_the_online_ones(refined, on
     # the online outputs are untouched beside the refined ones
     for name in ("trajectory.txt", "static_gaussians.ply"):
         assert filecmp.cmp(online / "online" / name, refined / "online" / name, shallow=False)
-    assert not filecmp.cmp(outs.online.trajectory, outs.trajectory, shallow=False)
+    # refine.trajectory is off by default: the poses are the online ones
+    assert filecmp.cmp(outs.online.trajectory, outs.trajectory, shallow=False)
+    assert not filecmp.cmp(outs.online.static_ply, outs.static_ply, shallow=False)
     # every frame has a mask; the gate-closed ones keep the online mask
     assert len(list(outs.masks.glob("*.exr"))) == 22
     assert filecmp.cmp(outs.online.frames_csv, outs.frames_csv, shallow=False)
@@ -120,7 +122,8 @@ def test_a_killed_refine_resumes_to_identical_outputs(store, online, refined, tm
 def test_switches_each_work_alone(store, online, tmp_path):
     outs = {}
     for name, over in (("masks", ["refine.trajectory=false", "refine.map=false"]),
-                       ("trajectory", ["refine.masks=false", "refine.map=false"])):
+                       ("trajectory", ["refine.masks=false", "refine.map=false",
+                                       "refine.trajectory=true"])):
         out = _copy_online(online, tmp_path / name)
         _refine(store, out, overrides=over)
         outs[name] = SequenceOutputs(out)
@@ -171,3 +174,22 @@ def test_refit_state_round_trips(store, online, refined):
     assert b.next == 7 and np.array_equal(b.poses, a.poses)
     assert b.rng.random() == a.rng.random()
     assert torch.equal(b.field.means, a.field.means)
+
+
+def test_the_refit_leaves_out_only_what_both_passes_call(refined):
+    """refine.fit_exclusion: `agreed` = final ∩ online; `final` = the final mask."""
+    from endomd_batch.export.exr import mask_name, read_exr_channels
+    from endomd_batch.job.refine_stage import fit_mask_reader
+
+    outs = SequenceOutputs(refined)
+    idx = np.array(sorted(int(p.stem) for p in outs.masks.glob("*.exr")))
+    shape = read_exr_channels(outs.masks / mask_name(int(idx[0])))["Y"].shape
+    agreed = fit_mask_reader(outs, idx, shape, "agreed")
+    final = fit_mask_reader(outs, idx, shape, "final")
+    n_final = n_agreed = 0
+    for pos, i in enumerate(idx):
+        f, a = final(pos), agreed(pos)
+        on = read_exr_channels(outs.online.masks / mask_name(int(i)))["Y"] >= 0.5
+        assert np.array_equal(a, f & on)
+        n_final, n_agreed = n_final + int(f.sum()), n_agreed + int(a.sum())
+    assert n_final > n_agreed > 0

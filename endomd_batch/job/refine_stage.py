@@ -123,6 +123,24 @@ def _final_mask(outs: SequenceOutputs, index: int, shape) -> np.ndarray:
     return read_exr_channels(p)["Y"] >= 0.5
 
 
+def fit_mask_reader(outs: SequenceOutputs, frame_index: np.ndarray, shape, how: str
+                    ) -> Callable[[int], np.ndarray]:
+    """The pixels the re-fit leaves out, by store position (`refine.fit_exclusion`): the final
+    mask, and with `agreed` only where the online pass's mask calls an artefact too — unless
+    the online pass wrote no masks at all (decomposition and lens evidence off), when the final
+    mask is the only detector there is."""
+    agreed = how == "agreed" and any(outs.online.masks.glob("*.exr"))
+
+    def mask_of(pos: int) -> np.ndarray:
+        idx = int(frame_index[pos])
+        final = _final_mask(outs, idx, shape)
+        if not agreed or not final.any():
+            return final
+        return final & (_online_mask(outs.online, idx, shape)[0] >= 0.5)
+
+    return mask_of
+
+
 def _load_field(online: SequenceOutputs, cfg: EndoMDConfig, device) -> GaussianField:
     g = read_ply(online.static_ply, isotropic=cfg.field.isotropic, device=device)
     normals = g.normals
@@ -220,7 +238,7 @@ def run_refine_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
         camera = Camera.from_K(store.K, store.width, store.height)
         refit = Refit(cfg, camera, device, _load_field(online, cfg, device), poses, reliable)
         resumed = _resume(work, tag, refit) if resume else None
-        mask_of = lambda pos: _final_mask(outs, int(store.frame_index[pos]), shape)  # noqa: E731
+        mask_of = fit_mask_reader(outs, store.frame_index, shape, cfg.refine.fit_exclusion)
         n = len(store)
         untrusted = DepthUntrusted.open(work / DepthUntrusted.NAME)
 

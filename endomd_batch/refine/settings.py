@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from endomd_batch.settings_base import Section
@@ -25,10 +27,20 @@ class RefineSettings(Section):
         "within a flush interval). Off: the online masks (EXR channel Y) are the final ones.",
     )
     trajectory: bool = Field(
-        True,
+        False,
         description="Refine every reliable frame's pose against the map on the pixels the "
         "final masks leave (photometric + depth); a refined pose is kept only where it lowers "
-        "the frame's own residual.",
+        "the frame's own residual. Off by default: against a map built from the same online "
+        "poses it removes a frame's inconsistency with the map, not the drift both share, and "
+        "it was measured to raise the ATE on held-out sequences (README \"Hindsight pass\").",
+    )
+    fit_exclusion: Literal["agreed", "final"] = Field(
+        "agreed",
+        description="Which pixels the re-fit leaves out: `agreed`, where the final mask and the "
+        "online pass's mask (its transient/lens EXR) both call an artefact; `final`, wherever "
+        "the final mask does. Leaving a pixel out costs an observation of the tissue behind it, "
+        "which through a thin or transparent artefact is nearly right; excluding every final "
+        "call was measured to cost 0.2–0.7 dB against excluding the agreed ones.",
     )
     map: bool = Field(
         True,
