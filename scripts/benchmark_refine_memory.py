@@ -3,9 +3,10 @@ from the store, so its memory grows with the map, not with the number of frames)
 
 For each length (default 200 and 1,000 frames) one synthetic sequence (drops, debris, a flush
 every ~150 frames) is generated, ingested small, run through the online SLAM, then the refine
-stage runs in a fresh subprocess whose peak resident memory (ru_maxrss) is read back. Printed per
-length: Gaussians in the online map, refine's peak RSS, the same process's RSS after importing
-and loading the map alone (the baseline), and refine's seconds.
+stage runs twice in a fresh subprocess: once to warm up (imports, the CPU kernel, caches), then
+with the kernel's peak-RSS counter reset (/proc/self/clear_refs), so the peak is the pass's own.
+Printed per length: Gaussians in the online map, the RSS before the second run, its peak
+(VmHWM), and its seconds.
 
     .venv/bin/python scripts/benchmark_refine_memory.py [--frames 200,1000] [--work DIR]
 """
@@ -30,29 +31,33 @@ from rich.table import Table
 ROOT = Path(__file__).resolve().parents[1]
 OVERRIDES = ["mapping.iterations=3", "refine.enabled=true"]
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 from pathlib import Path
 from endomd_batch.config import load_config
-from endomd_batch.job.refine_stage import _load_field, run_refine_stage
-from endomd_batch.outputs_contract import SequenceOutputs
-import torch
-store, out, cfg_path, overrides, mode = sys.argv[1:6]
+from endomd_batch.job.refine_stage import run_refine_stage
+store, out, cfg_path, overrides = sys.argv[1:5]
 cfg = load_config(cfg_path, overrides.split(";"))
-if mode == "baseline":  # what importing and holding the online map costs by itself
-    _load_field(SequenceOutputs(Path(out)).online, cfg, torch.device("cpu"))
-    t = 0.0
-else:
-    t0 = time.perf_counter()
-    run_refine_stage(Path(store), Path(out), cfg, resume=False)
-    t = time.perf_counter() - t0
-print(json.dumps({"maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                  "seconds": t}))
+
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1])
+
+# warm up (imports, the kernel, open3d): then reset the peak, so it is the pass's own
+run_refine_stage(Path(store), Path(out), cfg, resume=False)
+before = status("VmRSS:")
+with open("/proc/self/clear_refs", "w") as fh:
+    fh.write("5")
+t0 = time.perf_counter()
+run_refine_stage(Path(store), Path(out), cfg, resume=False)
+print(json.dumps({"rss_before_kb": before, "peak_kb": status("VmHWM:"),
+                  "seconds": time.perf_counter() - t0}))
 """
 
 
-def _child(store: Path, out: Path, cfg: Path, mode: str) -> dict:
+def _child(store: Path, out: Path, cfg: Path) -> dict:
     res = subprocess.run([sys.executable, "-c", CHILD, str(store), str(out), str(cfg),
-                          ";".join(OVERRIDES), mode], capture_output=True, text=True, check=True)
+                          ";".join(OVERRIDES)], capture_output=True, text=True, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -83,14 +88,13 @@ def main() -> int:
             run_slam_stage(store, out / "online", cfg)
             print(f"{name}: SLAM {time.perf_counter() - t0:.0f} s", flush=True)
         n_gauss = len(read_ply(out / "online" / "static_gaussians.ply").means)
-        base = _child(store, out, args.config, "baseline")
-        ref = _child(store, out, args.config, "refine")
-        rows.append((n, n_gauss, base["maxrss_kb"] / 1024, ref["maxrss_kb"] / 1024,
+        ref = _child(store, out, args.config)
+        rows.append((n, n_gauss, ref["rss_before_kb"] / 1024, ref["peak_kb"] / 1024,
                      ref["seconds"]))
     table = Table(title="Hindsight pass: peak memory against the recording's length "
                         "(84×67 px, cpu.yaml, mapping.iterations=3)")
-    for c in ("frames", "Gaussians (online)", "baseline RSS MB", "refine peak RSS MB",
-              "refine − baseline MB", "refine s"):
+    for c in ("frames", "Gaussians (online)", "RSS before MB", "peak RSS during MB",
+              "peak − before MB", "refine s"):
         table.add_column(c, justify="right")
     for n, g, b, r, s in rows:
         table.add_row(str(n), str(g), f"{b:.0f}", f"{r:.0f}", f"{r - b:.0f}", f"{s:.1f}")
