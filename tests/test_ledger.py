@@ -161,3 +161,68 @@ def test_an_unusable_ledger_location_is_a_one_line_error(tmp_path):
     with pytest.raises(EndoMDError) as exc:
         Ledger(blocker / "out" / "ledger.sqlite")
     assert "\n" not in str(exc.value) and "file" in str(exc.value)
+
+
+def test_the_reports_look_at_the_ledger_takes_no_write_lock(tmp_path):
+    """The report reads the ledger while a `process` holds its write lock: a read-only
+    connection reads the last committed state instead of waiting for the lock (a writer's
+    open takes BEGIN IMMEDIATE and would wait its 60 s timeout, then fail)."""
+    import sqlite3
+    import threading
+
+    from endomd_batch.outputs_contract import LEDGER_NAME
+    from endomd_batch.report.failures import ledger_states
+
+    with Ledger(tmp_path / LEDGER_NAME) as led:
+        led.enqueue("r", _jobs(["a"]), max_attempts=1)
+        w = _worker()
+        led.fail(led.claim(w, ["a"]), w, "frame 3: corrupt", 0.1)
+    holder = sqlite3.connect(tmp_path / LEDGER_NAME, isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")  # another command's write in progress
+    holder.execute("UPDATE jobs SET note='uncommitted' WHERE stage='slam'")
+    got: dict = {}
+    t = threading.Thread(target=lambda: got.update(res=ledger_states(tmp_path)))
+    t.start()
+    t.join(timeout=30)
+    try:
+        assert not t.is_alive(), "the report waited for the write lock"
+        states, problem = got["res"]
+        assert problem is None and states["a"].failed and "corrupt" in states["a"].message
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    with Ledger(tmp_path / LEDGER_NAME, read_only=True) as ro:
+        assert {r.stage for r in ro.jobs()} == set(STAGES)
+        with pytest.raises(EndoMDError, match="read-only"):
+            ro.requeue_dead()
+
+
+def test_status_fits_80_columns_with_a_row_per_sequence(tmp_path):
+    """`status` at 80 columns: every sequence and its stages on one line, names in full (its
+    ten-column per-job table cut them to four letters); `--jobs` keeps the per-job table."""
+    import os
+
+    from endomd_batch.job.spec import STAGES as ALL_STAGES
+    from endomd_batch.outputs_contract import LEDGER_NAME
+
+    seqs = ["cecum_t1_a_under_review", "sigmoid_t3_b"]
+    with Ledger(tmp_path / LEDGER_NAME) as led:
+        led.enqueue("r", _jobs(seqs, ALL_STAGES), max_attempts=1)
+        w = _worker()
+        c = led.claim(w, [seqs[1]])
+        led.fail(c, w, "frame 3: corrupt", 0.1)
+    env = dict(os.environ, COLUMNS="80")
+    res = subprocess.run([sys.executable, "-m", "endomd_batch", "status", str(tmp_path)],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    table = [ln for ln in lines if ln[:1] == " " and ln.strip().startswith(tuple(seqs))]
+    assert len(table) == 2 and all(len(ln) <= 80 for ln in table), table
+    assert table[0].split()[0] == seqs[0]  # the name in full
+    assert "pending" in table[0] and table[0].count("·") == len(ALL_STAGES)
+    assert "failed" in table[1] and table[1].count("✗") == len(ALL_STAGES)
+    assert any(ln.startswith(f"{seqs[1]}/ingest (failed): frame 3: corrupt") for ln in lines)
+    detail = subprocess.run([sys.executable, "-m", "endomd_batch", "status", str(tmp_path),
+                             "--jobs"], capture_output=True, text=True,
+                            env=dict(env, COLUMNS="250"), timeout=120)
+    assert detail.returncode == 0 and detail.stdout.count(seqs[0]) == len(ALL_STAGES)

@@ -52,9 +52,13 @@ __all__ = ["DONE", "FAILED", "FINISHED", "LEDGER_NAME", "PENDING", "RUNNING", "S
 class Ledger:
     """One connection to the ledger; open one per process (SQLite connections are not shared)."""
 
-    def __init__(self, path: Path, stale_after_s: float = 120.0):
+    def __init__(self, path: Path, stale_after_s: float = 120.0, read_only: bool = False):
         self.path = Path(path)
         self.stale_after_s = stale_after_s
+        self.read_only = read_only
+        if read_only:
+            self._open_read_only()
+            return
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # isolation_level=None: we issue BEGIN IMMEDIATE ourselves, so a claim's read and
@@ -85,6 +89,21 @@ class Ledger:
         if version != str(SCHEMA_VERSION):
             raise EndoMDError(f"ledger schema {version} is not {SCHEMA_VERSION}", self.path)
 
+    def _open_read_only(self) -> None:
+        """A look at the ledger that takes no write lock (the report): no schema set-up, no
+        migration; a ledger of another schema is an error, as for a writer."""
+        try:
+            self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=60.0,
+                                      isolation_level=None)
+            self.db.row_factory = sqlite3.Row
+            row = self.db.execute(
+                "SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise EndoMDError(f"cannot open the ledger ({exc})", self.path) from None
+        version = row[0] if row else None
+        if version != str(SCHEMA_VERSION):
+            raise EndoMDError(f"ledger schema {version} is not {SCHEMA_VERSION}", self.path)
+
     def _migrate_from_2(self) -> str:
         """Schema 2 → 3 inside the opening transaction: `outputs` (created above with the
         schema) and `jobs.repair`. Old finished jobs keep no output records until rerun."""
@@ -109,6 +128,9 @@ class Ledger:
     @contextlib.contextmanager
     def _write(self) -> Iterator[sqlite3.Connection]:
         """One write transaction; SQLite errors (disk full, read-only) become one-line errors."""
+        if self.read_only:
+            raise EndoMDError("the ledger was opened read-only: nothing may be written",
+                              self.path)
         try:
             self.db.execute("BEGIN IMMEDIATE")
             try:
@@ -329,9 +351,10 @@ class Ledger:
                                (event,)).fetchall()
 
 
-def open_existing(output_root: Path) -> Ledger:
-    """The ledger of an output root that must already have one (status, export)."""
+def open_existing(output_root: Path, read_only: bool = False) -> Ledger:
+    """The ledger of an output root that must already have one (status, export; the report
+    reads it with `read_only`, taking no write lock)."""
     path = Path(output_root) / LEDGER_NAME
     if not path.is_file():
         raise EndoMDError("no ledger here (run `endomd-batch process` first)", path)
-    return Ledger(path)
+    return Ledger(path, read_only=read_only)

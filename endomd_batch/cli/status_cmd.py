@@ -38,8 +38,11 @@ def status(
     verify: bool = typer.Option(
         False, "--verify", help="Check every finished job's files (size, sha256) against the "
         "ledger instead; runs nothing. Exit 1 when a file is missing or differs."),
+    jobs: bool = typer.Option(
+        False, "--jobs", help="One row per job (stage, attempts, worker, device, times) instead "
+        "of one row per sequence."),
 ) -> None:
-    """Every job of the cohort: state, attempts, worker, device, times, errors."""
+    """The cohort's state: a row per sequence (`--jobs`: per job), then errors and repairs."""
     output_root = resolve_output_root(output_root)
     if verify:
         _verify(output_root)
@@ -48,6 +51,57 @@ def status(
         ledger.requeue_dead()  # a job whose worker is gone is not shown as running
         rows = ledger.jobs()
     console = Console()
+    if jobs:
+        _jobs_table(console, output_root, rows)
+    else:
+        _sequences_table(console, output_root, rows)
+    _problems(console, rows)
+
+
+# one character per stage in the per-sequence view (legend printed under the table)
+_CODE = {("done", "ran"): "✓", ("done", "unchanged"): "=", ("done", "fallback"): "!",
+         "skipped": "-", "failed": "✗", "running": "▶", "pending": "·"}
+
+
+def _code(r) -> str:
+    if r.state == "done":
+        return _CODE.get((r.state, r.outcome), "✓")
+    return _CODE.get(r.state, "?")
+
+
+def _sequences_table(console: Console, output_root: Path, rows) -> None:
+    """A row per sequence: its state, a character per stage, its seconds (fits 80 columns)."""
+    import rich.box
+
+    stages: list[str] = []
+    by_seq: dict[str, list] = {}
+    for r in rows:
+        if r.stage not in stages:
+            stages.append(r.stage)
+        by_seq.setdefault(r.seq_id, []).append(r)
+    table = Table(title=f"ledger {output_root}", box=rich.box.SIMPLE_HEAD, padding=(0, 1),
+                  caption="--jobs: a row per job")
+    table.add_column("sequence", no_wrap=True)
+    table.add_column("state", no_wrap=True)
+    for st in stages:
+        table.add_column(st[:2], justify="center", no_wrap=True)
+    table.add_column("s", justify="right", no_wrap=True)
+    for seq, rs in by_seq.items():
+        by_stage = {r.stage: r for r in rs}
+        states = {r.state for r in rs}
+        state = next((s for s in ("failed", "running", "pending") if s in states), "done")
+        style = _STYLE.get(state, "")
+        table.add_row(seq, f"[{style}]{state}[/]",
+                      *[_code(by_stage[st]) if st in by_stage else "" for st in stages],
+                      f"{sum(r.seconds or 0.0 for r in rs):.1f}")
+    console.print(table)
+    console.print("stages: " + " ".join(f"{st[:2]} {st}" for st in stages), markup=False,
+                  soft_wrap=True)
+    console.print("✓ ran  = unchanged  ! fell back  - skipped  ✗ failed  ▶ running  · pending",
+                  markup=False, soft_wrap=True)
+
+
+def _jobs_table(console: Console, output_root: Path, rows) -> None:
     table = Table(title=f"ledger {output_root}")
     for col in ("sequence", "stage", "state", "outcome", "attempts", "worker", "device",
                 "claimed", "finished", "seconds"):
@@ -62,6 +116,9 @@ def status(
                       "" if r.seconds is None else f"{r.seconds:.1f}")
     console.print(table)
     console.print(", ".join(f"{n} {s}" for s, n in sorted(counts.items())) or "no jobs")
+
+
+def _problems(console: Console, rows) -> None:
     # errors below the table, one line each, so they are never cut by a narrow terminal
     for r in rows:
         why = r.error if r.state != "skipped" else r.note

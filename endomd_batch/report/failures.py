@@ -24,7 +24,7 @@ def ledger_states(output_root: Path) -> tuple[dict[str, SequenceState], str | No
     if not (Path(output_root) / LEDGER_NAME).is_file():
         return {}, None
     try:
-        ledger = open_existing(output_root)
+        ledger = open_existing(output_root, read_only=True)  # no write lock for a look
     except EndoMDError as exc:
         return {}, str(exc)
     try:
