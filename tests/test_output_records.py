@@ -223,3 +223,66 @@ def test_verify_accepts_an_export_that_wrote_nothing_because_the_mesh_is_off(tmp
     bad = _status(tmp_path / "out", "--verify")
     assert bad.returncode == 1 and "trajectory.txt" in bad.stderr
     assert "no output records" not in bad.stderr
+
+
+def test_a_rerun_trusts_an_unchanged_stat_and_verify_always_hashes(tmp_path):
+    """The skip decision reads a stat per file; `status --verify` (full) hashes. A write moves
+    the mtime, a replacement the inode: both are found without `full`. Only a file whose
+    content changed with its size, mtime and inode reset on purpose gets past the stat — and
+    `full` finds that too."""
+    from endomd_batch.job.records import record, verify
+
+    out = tmp_path / "seq"
+    (out / "transient").mkdir(parents=True)
+    (out / "mesh.ply").write_bytes(b"ply\n" + b"x" * 1000)
+    (rec,) = record("export", out)
+    assert rec.mtime_ns == (out / "mesh.ply").stat().st_mtime_ns and rec.inode
+    assert verify(out, [rec]) == [] and verify(out, [rec], full=True) == []
+    # written in place, same size: the mtime moves, the hash is compared
+    st = (out / "mesh.ply").stat()
+    with open(out / "mesh.ply", "r+b") as fh:
+        fh.seek(10)
+        fh.write(b"y")
+    os.utime(out / "mesh.ply", ns=(st.st_atime_ns, st.st_mtime_ns + 1))
+    assert [d.problem for d in verify(out, [rec])] == ["content differs from the ledger's "
+                                                        "(same size)"]
+    # the same bytes back but through a new file (a copy: new inode): hashed, and equal
+    (out / "mesh.ply").write_bytes(b"ply\n" + b"x" * 1000)
+    tmp = out / "copy.ply"
+    tmp.write_bytes((out / "mesh.ply").read_bytes())
+    os.replace(tmp, out / "mesh.ply")
+    assert verify(out, [rec]) == []
+    # content changed with size, mtime and inode forced back: past the stat, not past `full`
+    (rec,) = record("export", out)
+    st = (out / "mesh.ply").stat()
+    with open(out / "mesh.ply", "r+b") as fh:
+        fh.seek(10)
+        fh.write(b"z")
+    os.utime(out / "mesh.ply", ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert verify(out, [rec]) == []
+    assert [d.path for d in verify(out, [rec], full=True)] == ["mesh.ply"]
+    # a record from before schema 4 (no stat) is always hashed
+    old = OutputRecord(rec.path, rec.size, rec.sha256)
+    assert [d.path for d in verify(out, [old])] == ["mesh.ply"]
+
+
+def test_a_schema_3_ledger_gains_the_stat_columns(tmp_path):
+    path = tmp_path / "ledger.sqlite"
+    with Ledger(path) as led:
+        led.enqueue("r", [("a", "export", 0, 3, {})], max_attempts=1)
+        c = led.claim(_worker(), ["a"])
+        led.finish(c, _worker(), "done", "ran", 0.0, "i", "c",
+                   outputs=(OutputRecord("mesh.ply", 5, "cd" * 32, 123, 7),))
+    db = sqlite3.connect(path)  # back to schema 3: the stat columns gone, the version 3
+    db.executescript("CREATE TABLE o3 AS SELECT seq_id, stage, path, size, sha256 FROM outputs;"
+                     "DROP TABLE outputs; ALTER TABLE o3 RENAME TO outputs;"
+                     "UPDATE meta SET value='3' WHERE key='schema_version';")
+    db.close()
+    with Ledger(path) as led:
+        assert led.outputs("a", "export") == (OutputRecord("mesh.ply", 5, "cd" * 32),)
+        assert [e["detail"] for e in led.events("migrated")] == [f"schema 3 -> {SCHEMA_VERSION}"]
+        led.enqueue("r2", [("a", "export", 0, 3, {})], max_attempts=1, force=True)
+        c = led.claim(_worker(), ["a"])
+        led.finish(c, _worker(), "done", "ran", 0.0, "i", "c",
+                   outputs=(OutputRecord("mesh.ply", 5, "cd" * 32, 9, 8),))
+        assert led.outputs("a", "export")[0].mtime_ns == 9

@@ -8,8 +8,9 @@ run, skip, failure and requeue) that `status` and the tests read. `outputs` hold
 finished job wrote (path relative to the sequence folder, size, sha256): a rerun and
 `status --verify` check the files against it.
 
-Schema 3 added `outputs` and `jobs.repair`; a schema-2 ledger is migrated when opened (its
-finished jobs have no output records yet: their next rerun records them).
+Schema 3 added `outputs` and `jobs.repair`, schema 4 each record's stat (mtime, inode); an
+older ledger is migrated when opened (schema-2 jobs have no output records yet, schema-3
+records no stat: their next rerun hashes and records them).
 
 The file must live on a local disk of the host that writes it: SQLite's locking is not safe over
 network file systems, which is why the Ray executor writes it from the driver only.
@@ -79,8 +80,8 @@ class Ledger:
                                 (str(SCHEMA_VERSION),))
                 version = self.db.execute(
                     "SELECT value FROM meta WHERE key='schema_version'").fetchone()[0]
-                if version == "2":
-                    version = self._migrate_from_2()
+                if version in ("2", "3"):
+                    version = self._migrate(version)
         except OSError as exc:
             raise EndoMDError(f"cannot create the ledger ({exc.strerror or exc})",
                               exc.filename or self.path) from None
@@ -104,15 +105,21 @@ class Ledger:
         if version != str(SCHEMA_VERSION):
             raise EndoMDError(f"ledger schema {version} is not {SCHEMA_VERSION}", self.path)
 
-    def _migrate_from_2(self) -> str:
-        """Schema 2 → 3 inside the opening transaction: `outputs` (created above with the
-        schema) and `jobs.repair`. Old finished jobs keep no output records until rerun."""
+    def _migrate(self, version: str) -> str:
+        """Schema 2 or 3 → 4 inside the opening transaction. 3 added `outputs` (created above
+        with the schema when missing) and `jobs.repair`: old finished jobs keep no output
+        records until rerun. 4 added the stat of each recorded file (`outputs.mtime_ns`,
+        `inode`): records without it are hashed on the next rerun, as before."""
         cols = {r[1] for r in self.db.execute("PRAGMA table_info(jobs)")}
         if "repair" not in cols:
             self.db.execute("ALTER TABLE jobs ADD COLUMN repair TEXT")
+        out_cols = {r[1] for r in self.db.execute("PRAGMA table_info(outputs)")}
+        for col in ("mtime_ns", "inode"):
+            if col not in out_cols:
+                self.db.execute(f"ALTER TABLE outputs ADD COLUMN {col} INTEGER")
         self.db.execute("UPDATE meta SET value=? WHERE key='schema_version'",
                         (str(SCHEMA_VERSION),))
-        self._event(None, None, "migrated", None, f"schema 2 -> {SCHEMA_VERSION}")
+        self._event(None, None, "migrated", None, f"schema {version} -> {SCHEMA_VERSION}")
         return str(SCHEMA_VERSION)
 
     def close(self) -> None:
@@ -261,8 +268,10 @@ class Ledger:
 
     @staticmethod
     def _outputs(db: sqlite3.Connection, seq_id: str, stage: str) -> tuple[OutputRecord, ...]:
-        return tuple(OutputRecord(r["path"], r["size"], r["sha256"]) for r in db.execute(
-            "SELECT path, size, sha256 FROM outputs WHERE seq_id=? AND stage=? ORDER BY path",
+        return tuple(OutputRecord(r["path"], r["size"], r["sha256"], r["mtime_ns"], r["inode"])
+                     for r in db.execute(
+            "SELECT path, size, sha256, mtime_ns, inode FROM outputs WHERE seq_id=? AND stage=? "
+            "ORDER BY path",
             (seq_id, stage)))
 
     def heartbeat(self, worker: WorkerId) -> None:
@@ -295,8 +304,9 @@ class Ledger:
                 db.execute("DELETE FROM outputs WHERE seq_id=? AND stage=?",
                            (claim.seq_id, claim.stage))
                 db.executemany(
-                    "INSERT OR REPLACE INTO outputs VALUES (?,?,?,?,?)",
-                    [(claim.seq_id, claim.stage, o.path, o.size, o.sha256) for o in outputs])
+                    "INSERT OR REPLACE INTO outputs VALUES (?,?,?,?,?,?,?)",
+                    [(claim.seq_id, claim.stage, o.path, o.size, o.sha256, o.mtime_ns, o.inode)
+                     for o in outputs])
             self._event(claim.seq_id, claim.stage, outcome, worker.name,
                         f"{seconds:.3f}s" + (f"; {repair}" if repair else ""))
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from endomd_batch.job.records import OutputRecord
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 PENDING, RUNNING, DONE, FAILED, SKIPPED = "pending", "running", "done", "failed", "skipped"
 FINISHED = (DONE, SKIPPED)  # states that let the next stage of the sequence start
@@ -39,6 +39,9 @@ CREATE TABLE IF NOT EXISTS outputs (     -- what the last success of a job wrote
     seq_id TEXT NOT NULL, stage TEXT NOT NULL,
     path TEXT NOT NULL,                  -- relative to the sequence's output folder
     size INTEGER NOT NULL, sha256 TEXT NOT NULL,
+    mtime_ns INTEGER, inode INTEGER,      -- the file's stat when recorded (schema 4): a rerun
+                                          -- that finds size, mtime and inode unchanged skips
+                                          -- the hash (`status --verify` always hashes)
     PRIMARY KEY (seq_id, path)
 );
 CREATE TABLE IF NOT EXISTS runs (

@@ -10,6 +10,7 @@ stage and are not recorded.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,18 +21,31 @@ from endomd_batch.outputs_contract import refine_enabled, stage_files
 
 @dataclass(frozen=True)
 class OutputRecord:
-    """One file a job wrote, as the ledger keeps it (path relative to the sequence folder)."""
+    """One file a job wrote, as the ledger keeps it (path relative to the sequence folder), with
+    its stat when recorded (None in records from before schema 4)."""
 
     path: str
     size: int
     sha256: str
+    mtime_ns: int | None = None
+    inode: int | None = None
 
     def to_dict(self) -> dict:
-        return {"path": self.path, "size": self.size, "sha256": self.sha256}
+        return {"path": self.path, "size": self.size, "sha256": self.sha256,
+                "mtime_ns": self.mtime_ns, "inode": self.inode}
 
     @classmethod
     def from_dict(cls, d: dict) -> OutputRecord:
-        return cls(str(d["path"]), int(d["size"]), str(d["sha256"]))
+        opt = lambda k: None if d.get(k) is None else int(d[k])  # noqa: E731
+        return cls(str(d["path"]), int(d["size"]), str(d["sha256"]), opt("mtime_ns"),
+                   opt("inode"))
+
+    def same_stat(self, st: os.stat_result) -> bool:
+        """Whether the file's size, mtime and inode are the recorded ones: any write through
+        the file system moves the mtime, and a replacement (a copy, an atomic rename) the
+        inode, so the file is what was recorded unless someone reset its mtime on purpose."""
+        return (self.mtime_ns is not None and st.st_size == self.size
+                and st.st_mtime_ns == self.mtime_ns and st.st_ino == self.inode)
 
 
 @dataclass(frozen=True)
@@ -55,24 +69,40 @@ def owned_files(stage: str, out_dir: Path, refine: bool = False) -> list[Path]:
     return sorted(found)
 
 
+def _record(p: Path, out_dir: Path) -> OutputRecord:
+    before = p.stat()
+    digest = file_sha256(p)
+    st = p.stat()
+    same = (st.st_mtime_ns, st.st_ino, st.st_size) == (before.st_mtime_ns, before.st_ino,
+                                                      before.st_size)
+    # a file that changed while it was hashed keeps no stat: the next check hashes it
+    return OutputRecord(p.relative_to(out_dir).as_posix(), st.st_size, digest,
+                        st.st_mtime_ns if same else None, st.st_ino if same else None)
+
+
 def record(stage: str, out_dir: Path, refine: bool = False) -> tuple[OutputRecord, ...]:
-    """Size and sha256 of every file the stage owns (call it after the stage wrote them)."""
+    """Size, sha256 and stat of every file the stage owns (call it after the stage wrote
+    them)."""
     out_dir = Path(out_dir)
-    return tuple(OutputRecord(p.relative_to(out_dir).as_posix(), p.stat().st_size,
-                              file_sha256(p)) for p in owned_files(stage, out_dir, refine))
+    return tuple(_record(p, out_dir) for p in owned_files(stage, out_dir, refine))
 
 
-def verify(out_dir: Path, records: Iterable[OutputRecord]) -> list[Damage]:
-    """Every recorded file that is missing or differs (size first; the hash only when the size
-    matches, so a truncated gigabyte store costs a stat)."""
+def verify(out_dir: Path, records: Iterable[OutputRecord], full: bool = False) -> list[Damage]:
+    """Every recorded file that is missing or differs. Size first (a truncated gigabyte store
+    costs a stat); then, unless `full`, a file whose size, mtime and inode are the recorded
+    ones is taken as recorded (the skip decision of a rerun: a stat per file, whatever the
+    cohort's size); otherwise its hash is compared (`status --verify`: always)."""
     out_dir = Path(out_dir)
     damage = []
     for r in records:
         p = out_dir / r.path
         try:
-            size = p.stat().st_size
+            st = p.stat()
         except FileNotFoundError:
             damage.append(Damage(r.path, "missing"))
+            continue
+        size = st.st_size
+        if not full and r.same_stat(st):
             continue
         if size != r.size:
             damage.append(Damage(r.path, f"size {size} B, recorded {r.size} B"))
@@ -127,5 +157,5 @@ def verify_cohort(jobs: Iterable[tuple[str, str, Path, tuple[OutputRecord, ...],
             continue
         checked += len(records)
         problems += [FileProblem(seq_id, stage, Path(out_dir) / d.path, d.problem)
-                     for d in verify(out_dir, records)]
+                     for d in verify(out_dir, records, full=True)]
     return checked, problems
