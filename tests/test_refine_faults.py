@@ -73,6 +73,8 @@ def test_a_failing_refine_keeps_the_online_outputs_exported(cohort, tmp_path):
     assert rep.returncode == 0, rep.stderr
     page = (tmp_path / "copy" / "report" / SEQ / "index.html").read_text()
     assert "The hindsight pass failed" in page and "injected fault" in page
+    index = (tmp_path / "copy" / "report" / "index.html").read_text()
+    assert "failed: online exported" in index  # the cohort table's hindsight column
     # the next run retries the pass (its failure was not recorded as done for these inputs)
     res = _process(manifest, fault_env(None, tmp_path / "flags"))
     assert res.returncode == 0, res.stderr[-2000:]

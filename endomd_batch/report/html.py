@@ -36,7 +36,7 @@ from endomd_batch.outputs_contract import (
 )
 from endomd_batch.report.assets import PLOTLY_JS, write_plotly_js
 from endomd_batch.report.failures import SequenceState, ledger_states
-from endomd_batch.report.refine import refine_section
+from endomd_batch.report.refine import refine_cell, refine_section
 from endomd_batch.report.thumbnails import VIEWS, write_thumbnails
 
 __all__ = ["REPORT_DIR", "sequence_page", "write_report"]
@@ -86,11 +86,11 @@ def _thumbs_cell(sid: str, state: SequenceState | None, has_thumbs: bool) -> str
 
 
 def _cohort_table(rows: list[dict], states: dict[str, SequenceState],
-                  thumbs: set[str]) -> str:
+                  thumbs: set[str], output_root: Path) -> str:
     cols = [c for c in COLUMNS if c[0] in TABLE1] + [c for c in COLUMNS if c[0] not in TABLE1]
     head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h, _ in cols)
     out = ['<div class="scroll"><table><tr><th>Sequence</th><th>mesh (side / top / end)</th>'
-           f"<th>memory</th><th>decomp.</th>{head}</tr>"]
+           f"<th>memory</th><th>decomp.</th><th>hindsight pass</th>{head}</tr>"]
     for r in rows:
         sid = html.escape(r["sequence"])
         st = states.get(r["sequence"])
@@ -99,19 +99,19 @@ def _cohort_table(rows: list[dict], states: dict[str, SequenceState],
         cls = ' class="failed"' if st is not None and st.failed else ""
         out.append(f'<tr{cls}><td><a href="{sid}/index.html">{sid}</a></td>'
                    f"{_thumbs_cell(sid, st, r['sequence'] in thumbs)}"
-                   f"{flags}{cells}</tr>")
+                   f"{flags}{refine_cell(output_root / r['sequence'])}{cells}</tr>")
     evaluated = {r["sequence"] for r in rows}
     for seq, st in sorted(states.items()):
         if seq in evaluated:
             continue
         label = "FAILED" if st.failed else "not evaluated"
         out.append(f'<tr class="failed"><td>{html.escape(seq)}</td><td class="error" '
-                   f'colspan="{len(cols) + 3}"><b>{label}</b> — {html.escape(st.message)}</td>'
+                   f'colspan="{len(cols) + 4}"><b>{label}</b> — {html.escape(st.message)}</td>'
                    f"</tr>")
     for label, k in (("mean", 0), ("std", 1)):
         cells = "".join(f"<td>{_num(mean_std([r[n] for r in rows])[k], d)}</td>"
                         for n, _, _, d in cols)
-        out.append(f'<tr class="stat"><td>{label}</td><td></td><td></td><td></td>{cells}</tr>')
+        out.append(f'<tr class="stat"><td>{label}</td>{"<td></td>" * 4}{cells}</tr>')
     out.append("</table></div>")
     return "\n".join(out)
 
@@ -352,7 +352,7 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
             + (f'<p class="error">The job ledger could not be read: {html.escape(ledger_problem)}'
                "</p>" if ledger_problem else "")
             + "<h2>Results (the paper's Table 1 columns first)</h2>"
-            + _cohort_table(rows, states, thumbs)
+            + _cohort_table(rows, states, thumbs, output_root)
             + '<p class="note">Thumbnails: mesh.ply from three fixed views along its principal '
             "axes (side: across its length; top; end: down its length), ray-cast on the CPU; "
             "a failed sequence shows its error from the job ledger. "

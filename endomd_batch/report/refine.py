@@ -70,3 +70,22 @@ def refine_section(seq_dir: Path) -> str:
     return ("<h2>Hindsight pass</h2>" + head
             + "<table><tr><th>metric</th><th>online</th><th>refined</th></tr>"
             + "".join(cells) + "</table>")
+
+
+def refine_cell(seq_dir: Path) -> str:
+    """The cohort table's cell: the pass's gain on the static map (refined − online, static vs
+    clean frames), "failed" when it fell back to the online outputs, empty without a pass."""
+    outs = SequenceOutputs(seq_dir)
+    run = _read(outs.refine_run)
+    if run is None:
+        return "<td></td>"
+    if run.get("status") != "ok":
+        why = html.escape(str(run.get("reason", "")))
+        return f"<td class='worse' title='{why}'>failed: online exported</td>"
+    path = ("images", "static_vs_clean", "psnr_db")
+    a = _get(_read(outs.online.metrics) or {}, path)
+    b = _get(_read(outs.metrics) or {}, path)
+    if a is None or b is None:
+        return "<td>ran</td>"
+    cls = "better" if b > a else "worse" if b < a else ""
+    return f"<td class='{cls}'>{b - a:+.2f} dB</td>"
