@@ -193,3 +193,35 @@ def test_the_refit_leaves_out_only_what_both_passes_call(refined):
         assert np.array_equal(a, f & on)
         n_final, n_agreed = n_final + int(f.sum()), n_agreed + int(a.sum())
     assert n_final > n_agreed > 0
+
+
+def test_on_a_clean_lens_the_pass_calls_nothing_and_keeps_the_map(tmp_path):
+    """The clean-lens control of the store above (no drops, no debris; the flush kept): the
+    masks call (almost) nothing and the re-fitted map renders the clean frames no worse than
+    the online one."""
+    from endomd_batch.config import IngestSettings
+    from endomd_batch.data.ingest import ingest_sequence
+    from endomd_batch.data.synth import SynthSpec, generate_sequence
+    from endomd_batch.export.exr import read_exr_channels
+
+    spec = SynthSpec(name="s", frames=22, width=337, height=270, seed=7, flush_count=1,
+                     flush_frames=4, drop_count=2, debris_count=1).clean_lens()
+    generate_sequence(tmp_path, spec)
+    store = tmp_path / "frames.h5"
+    ingest_sequence(tmp_path / "s", store, IngestSettings(width_px=84, height_px=67))
+    out = tmp_path / "seq"
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        run_slam_stage(store, out / "online", load_config(None, OVERRIDES))
+    finally:
+        torch.set_num_threads(n)
+    _refine(store, out)
+    called = [float((read_exr_channels(p)["Y"] >= 0.5).mean())
+              for p in sorted((out / "transient").glob("*.exr"))]
+    assert np.mean(called) < 0.01
+    cfg = load_config(None, OVERRIDES)
+    gt = tmp_path / "groundtruth" / "s"
+    ref = evaluate_sequence(out, cfg, gt, store_path=store)["images"]["static_vs_clean"]
+    on = evaluate_sequence(out / "online", cfg, gt, store_path=store)["images"]["static_vs_clean"]
+    assert ref["psnr_db"] >= on["psnr_db"] - 0.3, (ref["psnr_db"], on["psnr_db"])
