@@ -130,6 +130,11 @@ class SequenceOutputs:
         return self.root / CHECKPOINT_DIR
 
     @property
+    def sequence_id(self) -> str:
+        """The sequence this folder holds outputs of (its online/ copy belongs to its parent)."""
+        return self.root.parent.name if self.root.name == ONLINE_DIR else self.root.name
+
+    @property
     def online(self) -> SequenceOutputs:
         """The online SLAM's outputs when the hindsight pass runs (ONLINE_DIR)."""
         return SequenceOutputs(self.root / ONLINE_DIR)

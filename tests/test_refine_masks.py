@@ -18,9 +18,8 @@ from endomd_batch.refine.evidence import (
     lens_intervals,
     persistence,
     scene_depth,
-    smooth_interval,
 )
-from endomd_batch.refine.masks import decide_masks
+from endomd_batch.refine.masks import decide_masks, smooth_streamed
 from endomd_batch.refine.settings import RefineSettings
 from endomd_batch.slam.lens_settings import LensEvidenceSettings
 
@@ -131,28 +130,27 @@ def test_no_comparison_crosses_a_closed_gate(tmp_path):
     assert sorted(order) == intervals[0] + intervals[1]  # the gate-closed frames are not decided
 
 
-def test_streamed_smoother_equals_the_in_memory_reference(tmp_path):
-    """decide_masks' forward messages go through float16 HDF5; the posterior it emits matches
-    the float32 forward–backward reference within float16's resolution."""
+def test_the_streamed_smoother_gives_the_two_state_chains_exact_posterior(tmp_path):
+    """decide_masks' forward–backward (forward messages through float16 HDF5) against the
+    exact posterior of a two-state chain computed by brute force, pixel by pixel."""
     rng = np.random.default_rng(3)
-    llr = [rng.normal(0, 2, (8, 9)).astype(np.float32) for _ in range(15)]
+    llr = [rng.normal(0, 2, (4, 5)).astype(np.float32) for _ in range(15)]
     s = LensEvidenceSettings(enabled=True)
-    r = RefineSettings()
-    switch = 1.0 / r.persistence_frames
-    ref = smooth_interval(llr, s.prior, switch)
-    # the reference by brute force on one pixel: the two-state chain's exact posterior
-    p0 = s.prior
+    switch = 1.0 / RefineSettings().persistence_frames
+    got = dict(smooth_streamed(iter(llr), len(llr), (4, 5), s.prior, switch, tmp_path / "x.h5"))
+    assert sorted(got) == list(range(len(llr)))
     T = np.array([[1 - switch, switch], [switch, 1 - switch]])
-    lik = np.array([[1.0, np.exp(x[0, 0])] for x in llr])  # tissue, lens
-    alpha = [np.array([1 - p0, p0]) * lik[0]]
-    for t in range(1, len(llr)):
-        alpha.append((alpha[-1] @ T) * lik[t])
-    beta = [np.ones(2)]
-    for t in range(len(llr) - 1, 0, -1):
-        beta.insert(0, T @ (lik[t] * beta[0]))
-    post = [a * b for a, b in zip(alpha, beta)]
-    exact = [np.log(p[1] / p[0]) for p in post]
-    np.testing.assert_allclose([x[0, 0] for x in ref], exact, atol=1e-3)
+    for v, u in np.ndindex(4, 5):
+        lik = np.array([[1.0, np.exp(float(x[v, u]))] for x in llr])  # tissue, lens
+        alpha = [np.array([1 - s.prior, s.prior]) * lik[0]]
+        for t in range(1, len(llr)):
+            alpha.append((alpha[-1] @ T) * lik[t])
+        beta = [np.ones(2)]
+        for t in range(len(llr) - 1, 0, -1):
+            beta.insert(0, T @ (lik[t] * beta[0]))
+        exact = [np.log(a[1] * b[1] / (a[0] * b[0])) for a, b in zip(alpha, beta)]
+        # float16 messages: log-odds within ±12 to about 0.01
+        np.testing.assert_allclose([got[t][v, u] for t in range(len(llr))], exact, atol=0.05)
     # and persistence is the chain's one-step log-odds map
     x = np.float32(1.3)
     p = 1 / (1 + np.exp(-x))

@@ -26,7 +26,6 @@ from endomd_batch.export.tum import read_tum
 from endomd_batch.outputs_contract import (
     MASK_DIR,
     METRICS_NAME,
-    ONLINE_DIR,
     RENDERS_NAME,
     SequenceOutputs,
 )
@@ -247,11 +246,6 @@ def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
     return _images_section(acc, len(frames), ev, lp), _transient_section(acc, tr, gt, ev)
 
 
-def sequence_name(out_dir: Path) -> str:
-    """The sequence an output folder belongs to (its online/ copy included)."""
-    return out_dir.parent.name if out_dir.name == ONLINE_DIR else out_dir.name
-
-
 def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
                       gt_dir: Path | None = None, *, store_path: Path | None = None) -> dict:
     """Evaluate one sequence output folder; writes and returns its metrics.json content.
@@ -270,7 +264,7 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
     rows = read_frames_csv(frames_path)
     metrics = {
         "schema_version": SCHEMA_VERSION,
-        "sequence": sequence_name(out_dir),
+        "sequence": outs.sequence_id,
         "ablation": {"memory": cfg.memory.enabled, "decomposition": cfg.decomposition.enabled},
         "trajectory": trajectory_metrics(out_dir),
     }
@@ -278,7 +272,7 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
     gt = None
     if store_path.is_file():
         with FrameStore(store_path) as store:
-            name = sequence_name(out_dir)
+            name = outs.sequence_id
             gt_dir = gt_dir if gt_dir is not None else default_gt_dir(store.attrs, name)
             gt = load_groundtruth(gt_dir, store) if gt_dir is not None else None
             metrics["images"], metrics["transient_masks"] = image_metrics(

@@ -26,6 +26,7 @@ from endomd_batch.atomic import write_bytes_atomic, write_text_atomic
 from endomd_batch.config import EndoMDConfig, config_to_yaml
 from endomd_batch.data.framestore import Frame, FrameStore
 from endomd_batch.device import resolve_device
+from endomd_batch.errors import InputError
 from endomd_batch.export.exr import mask_name, read_exr_channels, write_alpha_exr
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import read_tum, write_tum
@@ -225,8 +226,6 @@ def run_refine_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
         _, poses = read_tum(online.trajectory)
         rows = read_frames_csv(online.frames_csv)
         if len(rows) != len(store) or len(poses) != len(store):
-            from endomd_batch.errors import InputError
-
             raise InputError(f"the online outputs hold {len(rows)} frames, the store "
                              f"{len(store)}: rerun the slam stage", online.root)
         reliable = [r["gate"] == "1" for r in rows]

@@ -120,27 +120,13 @@ def persistence(log_odds: np.ndarray, switch: float) -> np.ndarray:
     return (np.logaddexp(l1q + x, lq) - np.logaddexp(lq + x, l1q)).astype(np.float32)
 
 
-def smooth_interval(llr: list[np.ndarray], prior: float, switch: float) -> list[np.ndarray]:
-    """Posterior log-odds of every frame of one interval from its per-frame log-likelihood
-    ratios (the in-memory reference of the streamed `Smoother`)."""
-    f, fwd = np.float32(np.log(prior / (1 - prior))), []
-    for i, lam in enumerate(llr):
-        f = (lam + (f if i == 0 else persistence(f, switch))).astype(np.float32)
-        fwd.append(f)
-    out, r = [None] * len(llr), np.zeros_like(llr[0]) if llr else None
-    for i in range(len(llr) - 1, -1, -1):
-        out[i] = fwd[i] + r
-        r = persistence(llr[i] + r, switch)
-    return out
-
-
 def final_mask(posterior_log_odds: np.ndarray, s: LensEvidenceSettings
                ) -> tuple[np.ndarray, np.ndarray]:
     """(soft evidence m in [0, 1], called mask) after the online completion (rims closed,
     enclosed insides filled). A band of half a patch along an artefact's outline stays
     undecided: a patch there holds both the artefact and the moving tissue, so neither
-    hypothesis matches it (growing the mask into it was measured to call as much tissue next to
-    false calls as lens next to true ones: precision 0.52 → 0.41 on a generated sequence)."""
+    hypothesis matches it; growing the mask into it calls tissue next to false calls as readily
+    as lens next to true ones (README "Hindsight pass")."""
     m = (1.0 / (1.0 + np.exp(-posterior_log_odds.astype(np.float32)))).astype(np.float32)
     return complete_mask(m, s)
 

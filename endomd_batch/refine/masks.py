@@ -8,7 +8,7 @@ window of frames and a few (H, W) arrays, whatever the recording's length.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,38 +35,52 @@ class MaskFrame:
     mask: np.ndarray  # (H, W) bool: called (posterior ≥ threshold, rims closed and filled)
 
 
+def smooth_streamed(llrs: Iterable[np.ndarray], n: int, shape: tuple[int, int],
+                    prior: float, switch: float, scratch: Path,
+                    tick: Callable[[], None] | None = None
+                    ) -> Iterator[tuple[int, np.ndarray]]:
+    """Forward–backward over one interval of `n` frames: consumes the per-frame log-likelihood
+    ratios in order (forward messages to `scratch`, float16) and yields (i, posterior log-odds)
+    from the last frame back to the first. `tick` is called once per frame and pass."""
+    prior_lo = np.float32(np.log(prior / (1 - prior)))
+    with h5py.File(scratch, "w") as f:
+        llr = f.create_dataset("llr", (n, *shape), np.float16, chunks=(1, *shape))
+        fwd = f.create_dataset("fwd", (n, *shape), np.float16, chunks=(1, *shape))
+        msg = None
+        for i, lam in enumerate(llrs):
+            msg = lam + (prior_lo if msg is None else persistence(msg, switch))
+            np.clip(msg, -12.0, 12.0, out=msg)
+            llr[i], fwd[i] = lam, msg
+            if tick is not None:
+                tick()
+        back = np.zeros(shape, np.float32)
+        for i in range(n - 1, -1, -1):
+            yield i, fwd[i].astype(np.float32) + back
+            back = persistence(llr[i].astype(np.float32) + back, switch)
+            np.clip(back, -12.0, 12.0, out=back)
+            if tick is not None:
+                tick()
+
+
 def decide_masks(reliable: list[bool], build: Callable[[int], EvidenceFrame], K: np.ndarray,
                  shape: tuple[int, int], s: LensEvidenceSettings, r: RefineSettings,
                  scratch: Path, emit: Callable[[MaskFrame], None],
                  progress: Callable[[int, int], None] | None = None) -> int:
     """Decide the masks of every reliable frame; `emit` gets them (any order within an interval,
     intervals in order). Returns how many frames were decided."""
-    switch = 1.0 / r.persistence_frames
-    prior = np.float32(np.log(s.prior / (1 - s.prior)))
     intervals = lens_intervals(reliable)
-    total, done = sum(len(iv) for iv in intervals), 0
+    total, done = sum(len(iv) for iv in intervals), [0]
     scratch.parent.mkdir(parents=True, exist_ok=True)
+
+    def tick() -> None:
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], 2 * total)
+
     for iv in intervals:
-        with h5py.File(scratch, "w") as f:
-            llr = f.create_dataset("llr", (len(iv), *shape), np.float16, chunks=(1, *shape))
-            fwd = f.create_dataset("fwd", (len(iv), *shape), np.float16, chunks=(1, *shape))
-            msg = None
-            for i, lam in enumerate(interval_scores(iv, build, K, s, r)):
-                msg = lam + (prior if msg is None else persistence(msg, switch))
-                np.clip(msg, -12.0, 12.0, out=msg)
-                llr[i], fwd[i] = lam, msg
-                done += 1
-                if progress is not None:
-                    progress(done, 2 * total)
-            back = np.zeros(shape, np.float32)
-            for i in range(len(iv) - 1, -1, -1):
-                post = fwd[i].astype(np.float32) + back
-                lens, mask = final_mask(post, s)
-                emit(MaskFrame(iv[i], lens, mask))
-                back = persistence(llr[i].astype(np.float32) + back, switch)
-                np.clip(back, -12.0, 12.0, out=back)
-                done += 1
-                if progress is not None:
-                    progress(done, 2 * total)
+        for i, post in smooth_streamed(interval_scores(iv, build, K, s, r), len(iv), shape,
+                                       s.prior, 1.0 / r.persistence_frames, scratch, tick):
+            lens, mask = final_mask(post, s)
+            emit(MaskFrame(iv[i], lens, mask))
     scratch.unlink(missing_ok=True)
     return total

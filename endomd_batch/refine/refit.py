@@ -103,12 +103,12 @@ class Refit:
     def field(self) -> GaussianField:
         return self.mapper.field
 
-    def view(self, f: Frame, mask: np.ndarray) -> tuple[MapView, torch.Tensor]:
+    def view(self, f: Frame, mask: np.ndarray) -> MapView:
         view = MapView.from_numpy(f.rgb, f.depth, f.valid, self.poses[f.position], self.device,
                                   f.position)
         keep = ~dilated(mask, self.cfg.refine.mask_dilate_px)
         view.trust = torch.from_numpy(keep.astype(np.float32)).to(self.device)
-        return view, view.trust
+        return view
 
     # -- phase 1: what the recording does not support ------------------------------------------
     def prune_unsupported(self, frames: Callable[[], object], mask_of: Callable[[int], np.ndarray]
@@ -158,7 +158,7 @@ class Refit:
             return
         positions = [i for i, ok in enumerate(self.reliable) if ok]
         pos = positions[int(self.rng.integers(len(positions)))]
-        view, _ = self.view(frame_of(pos), mask_of(pos))
+        view = self.view(frame_of(pos), mask_of(pos))
         s = self.mapper.map_frame(view, [])
         self.stats.added += s.added
         self.stats.pruned += s.pruned
@@ -166,7 +166,8 @@ class Refit:
 
     def _refine_pose(self, f: Frame, mask: np.ndarray) -> None:
         m, r = self.cfg.mapping, self.cfg.refine
-        camera, view, trust = downsampled(self.camera, *self.view(f, mask), r.pose_downsample)
+        view = self.view(f, mask)
+        camera, view, trust = downsampled(self.camera, view, view.trust, r.pose_downsample)
         fit = refine_pose(_snapshot(self.field), camera, view, trust, self.cfg.render,
                           r.pose_iterations, r.pose_lr_rad, r.pose_lr_mm, m.lambda_rgb,
                           m.lambda_depth)

@@ -32,15 +32,15 @@ class RefineSettings(Section):
         "final masks leave (photometric + depth); a refined pose is kept only where it lowers "
         "the frame's own residual. Off by default: against a map built from the same online "
         "poses it removes a frame's inconsistency with the map, not the drift both share, and "
-        "it was measured to raise the ATE on held-out sequences (README \"Hindsight pass\").",
+        "it raised the ATE on held-out sequences (README \"Hindsight pass\").",
     )
     fit_exclusion: Literal["agreed", "final"] = Field(
         "agreed",
         description="Which pixels the re-fit leaves out: `agreed`, where the final mask and the "
         "online pass's mask (its transient/lens EXR) both call an artefact; `final`, wherever "
         "the final mask does. Leaving a pixel out costs an observation of the tissue behind it, "
-        "which through a thin or transparent artefact is nearly right; excluding every final "
-        "call was measured to cost 0.2–0.7 dB against excluding the agreed ones.",
+        "which through a thin or transparent artefact is nearly right (README \"Hindsight "
+        "pass\": figures for both).",
     )
     map: bool = Field(
         True,
@@ -106,9 +106,7 @@ class RefineSettings(Section):
     pose_downsample: int = Field(
         1, ge=1, le=8,
         description="The pose correction renders at 1/this resolution (a render costs ~this² "
-        "less); at 2 the corrections were measured to lose their gain (ATE 0.095 → 0.103 mm on a "
-        "40-frame sequence whose online ATE was 0.099 mm): its sub-pixel corrections need the "
-        "full-resolution texture.",
+        "less); its sub-pixel corrections need the full-resolution texture (README).",
     )
     pose_lr_rad: float = Field(
         2e-4, gt=0.0,

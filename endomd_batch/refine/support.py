@@ -13,9 +13,8 @@ A Gaussian that more frames saw through than saw (at least `SEE_THROUGH_MIN`) fl
 from an artefact's depth reading or from noise, and the frames measured the wall behind it. A
 Gaussian that only masked pixels support is kept unless frames saw through it: under an artefact
 that stays for the whole interval it is the only thing holding that tissue, and removing it
-leaves a hole (measured: 85 such Gaussians under a drop that never moved cost 6 dB over the
-whole image). The re-fit leaves the masked pixels out, so it no longer learns the artefact's
-look there; the online colour stays. A Gaussian no frame saw either way is kept.
+leaves a hole (README "Hindsight pass"). The re-fit leaves the masked pixels out, so it no
+longer learns the artefact's look there; the online colour stays. A Gaussian no frame saw either way is kept.
 """
 
 from __future__ import annotations
