@@ -32,6 +32,17 @@ ONLINE_DIR = "online"
 REFINE_RUN_NAME = "refine_run.json"
 REFINE_WORK_DIR = "refine_work"
 MESH_NAME = "mesh.ply"
+# … by the coverage stage (README "Coverage"); ingest keeps a C3VDv2 sequence's own coverage mesh
+COVERAGE_PLY_NAME = "coverage.ply"
+COVERAGE_OBJ_NAME = "coverage_mesh.obj"
+COVERAGE_JSON_NAME = "coverage.json"
+COVERAGE_MAP_NAME = "coverage_map.png"
+COVERAGE_GT_NAME = "coverage_mesh_gt.obj"
+# in a source sequence folder (C3VDv2 and the generator): the dataset's coverage mesh; beside a
+# synthetic sequence's ground truth: the clear-lens one (generator: flush frames and pixels behind
+# drops or debris observe nothing)
+SOURCE_COVERAGE_NAME = "coverage_mesh.obj"
+GT_CLEAR_COVERAGE_NAME = "coverage_clear_mesh.obj"
 METRICS_NAME = "metrics.json"
 PLOTS_DIR = "plots"
 
@@ -47,12 +58,13 @@ REPORT_DIR = "report"
 # ground truth, the run info and the transient field come on top.
 SLAM_REQUIRED = (TRAJECTORY_NAME, FRAMES_CSV_NAME, STATIC_PLY_NAME, CONFIG_NAME)
 STAGE_FILES: dict[str, tuple[str, ...]] = {
-    "ingest": (FRAME_STORE_NAME,),
+    "ingest": (FRAME_STORE_NAME, COVERAGE_GT_NAME),
     "match": (),
     "slam": (*SLAM_REQUIRED, TRAJECTORY_GT_NAME, RUN_INFO_NAME, RENDERS_NAME, f"{MASK_DIR}/*.exr"),
     "refine": (*SLAM_REQUIRED, TRAJECTORY_GT_NAME, RUN_INFO_NAME, RENDERS_NAME,
                f"{MASK_DIR}/*.exr", REFINE_RUN_NAME),
     "export": (MESH_NAME,),
+    "coverage": (COVERAGE_PLY_NAME, COVERAGE_OBJ_NAME, COVERAGE_JSON_NAME, COVERAGE_MAP_NAME),
     "evaluate": (METRICS_NAME,),
 }
 # with refine on, the stages that also write the online result's copy in ONLINE_DIR
@@ -128,6 +140,27 @@ class SequenceOutputs:
     @property
     def checkpoints(self) -> Path:
         return self.root / CHECKPOINT_DIR
+
+    @property
+    def coverage_ply(self) -> Path:
+        return self.root / COVERAGE_PLY_NAME
+
+    @property
+    def coverage_obj(self) -> Path:
+        return self.root / COVERAGE_OBJ_NAME
+
+    @property
+    def coverage_json(self) -> Path:
+        return self.root / COVERAGE_JSON_NAME
+
+    @property
+    def coverage_map(self) -> Path:
+        return self.root / COVERAGE_MAP_NAME
+
+    @property
+    def coverage_gt(self) -> Path:
+        """A C3VDv2 sequence's own coverage_mesh.obj, kept by ingest (ground truth)."""
+        return self.root / COVERAGE_GT_NAME
 
     @property
     def sequence_id(self) -> str:

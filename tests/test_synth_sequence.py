@@ -340,3 +340,56 @@ def test_failure_leaves_no_partial_output(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="disk full"):
         generate_sequence(tmp_path, _spec(name="x", frames=20, flush_count=0))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_coverage_truth_flags_every_face_a_pixel_saw(severe):
+    """coverage_mesh.obj (C3VDv2's convention, any pixel of any frame) and the clear-lens one
+    (no flush frame, no pixel behind a drop or debris), checked against the depth maps: the face
+    under each valid depth pixel of a clean frame is flagged in both; a flush frame's faces only
+    in the dataset's."""
+    from endomd_batch.coverage.obj_io import read_coverage_obj
+
+    root, spec, res = severe
+    seq, gt = root / "severe", root / "groundtruth" / "severe"
+    v, f, seen = read_coverage_obj(seq / "coverage_mesh.obj")
+    v2, f2, clear = read_coverage_obj(gt / "coverage_clear_mesh.obj")
+    assert np.array_equal(v, v2) and np.array_equal(f, f2)
+    assert not (clear & ~seen).any() and 0 < clear.sum() < seen.sum() < len(f)
+    intr = read_intrinsics(root / "camera_intrinsics.txt")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                        o3d.core.Tensor(f.astype(np.uint32)))
+    flush = [int(r["frame"]) for r in _labels(gt) if r["flush"] == "1"]
+
+    def faces_seen_by(i: int, mask_out: bool) -> np.ndarray:
+        d = _depth_mm(seq, i)
+        ok = (d > 0) & (d < 99.9)
+        if mask_out:
+            ok &= _grey(gt / "transient" / f"{i:04d}.png") == 0
+        vv, uu = np.nonzero(ok)
+        rays = unproject(intr, uu, vv)
+        world = (rays * (d[ok] / rays[:, 2])[:, None]) @ _poses(seq)[i][:3, :3].T \
+            + _poses(seq)[i][:3, 3]
+        hit = scene.compute_closest_points(o3d.core.Tensor(world.astype(np.float32)))
+        return np.unique(hit["primitive_ids"].numpy())
+
+    clean = faces_seen_by(0, mask_out=True)  # frame 0: before any flush
+    assert seen[clean].mean() > 0.995 and clear[clean].mean() > 0.995
+    washed = faces_seen_by(flush[len(flush) // 2], mask_out=False)
+    only_then = washed[~clear[washed]]
+    assert len(only_then) and seen[only_then].all()  # what only the flush saw: not "clear"
+
+
+def test_a_retreat_backs_the_camera_up_and_comes_back():
+    spec = _spec(flush_count=0, retreat_mm=2.0, retreat_at=0.5)
+    scene = gen.build_scene(spec)
+    z = scene.poses[:, :3, 2]
+    progress = np.concatenate([[0.0], np.cumsum(
+        np.einsum("ij,ij->i", np.diff(scene.poses[:, :3, 3], axis=0), z[:-1]))])
+    back = np.flatnonzero(np.diff(progress) < 0)
+    assert len(back) and back[0] >= int(0.5 * (spec.frames - 1)) - 1
+    peak = progress[: back[0] + 1].max()
+    assert peak - progress[back[-1] + 1] == pytest.approx(2.0, abs=0.35)
+    assert progress[-1] > peak  # it advanced past where it had been
+    # a spec without a retreat writes the YAML it wrote before the option existed
+    assert "retreat" not in _spec(flush_count=0).to_yaml() and "retreat_mm" in spec.to_yaml()

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from endomd_batch.coverage.obj_io import write_coverage_obj
 from endomd_batch.data.omni import C3VDV2_INTRINSICS, OmniIntrinsics, format_intrinsics
 from endomd_batch.data.synth import writer
 from endomd_batch.data.synth.colon import ColonMesh, build_colon
@@ -36,6 +37,7 @@ from endomd_batch.data.synth.spec import SynthSpec
 from endomd_batch.data.synth.texture import MucosaTexture
 from endomd_batch.data.synth.trajectory import build_trajectory, colon_span, plan_steps
 from endomd_batch.errors import InputError
+from endomd_batch.outputs_contract import GT_CLEAR_COVERAGE_NAME, SOURCE_COVERAGE_NAME
 
 FPS = 29.97  # C3VD's frame rate, for the summary sheet's speed in mm/s
 MESH_COLOUR_FOOTPRINT_MM = 0.3
@@ -45,6 +47,9 @@ MESH_COLOUR_FOOTPRINT_MM = 0.3
 N_BASE_STREAMS = 9
 N_LATER_STREAMS = 8
 NEW_KINDS = ("refract", "film")
+# the coverage ground truth: C3VDv2's own definition (any primary ray of any frame) in the
+# sequence folder, and the one a recording can be held to (frames outside flushes, pixels not
+# hidden by a drop or debris; a thin film veils the wall but does not hide it) beside the truth
 
 
 def _streams(seed: int) -> tuple[list[np.random.Generator], list[np.random.Generator]]:
@@ -101,7 +106,7 @@ def build_scene(spec: SynthSpec) -> _Scene:
     (r_flush, r_steps, r_colon, r_tex, r_traj, r_drops, r_debris, _r_noise, _r_fx) = base
     flushes = plan_flushes(r_flush, spec.frames, spec.flush_count, spec.flush_frames)
     steps = plan_steps(r_steps, spec.frames, spec.speed_median_mm, spec.speed_max_mm, flushes,
-                       spec.flush_travel_mm)
+                       spec.flush_travel_mm, spec.retreat_mm, spec.retreat_at)
     ell0, ell1 = colon_span(steps)
     colon = build_colon(r_colon, ell0, ell1, spec.colon_radius_mm, spec.radius_variation,
                         spec.fold_spacing_mm, spec.fold_depth_mm, spec.bend_radius_mm)
@@ -162,10 +167,13 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
             mesh_job = pool.submit(_write_mesh, gt_dir / "mesh.ply", scene.colon, scene.texture)
             write = lambda i: frames.write(i, seq_dir, gt_dir)  # noqa: E731
             if workers > 1:
-                labels = list(pool.map(write, range(spec.frames)))
+                written = list(pool.map(write, range(spec.frames)))
             else:
-                labels = [write(i) for i in range(spec.frames)]
+                written = [write(i) for i in range(spec.frames)]
             mesh_job.result()
+        labels = [w.labels for w in written]
+        _write_coverage(seq_dir / SOURCE_COVERAGE_NAME, gt_dir / GT_CLEAR_COVERAGE_NAME,
+                        scene.colon, written)
         lines = ["frame,flush,drop_fraction,debris_fraction"
                  + (",film_fraction" if spec.film_count else "")]
         lines += [f"{i},{f},{d:.6f},{b:.6f}" + (f",{m:.6f}" if spec.film_count else "")
@@ -195,6 +203,17 @@ class _Frame:
     drop: np.ndarray | None  # (H, W) bool lens masks, None while no blob is alive
     debris: np.ndarray | None
     film: np.ndarray | None = None  # None also while no film is on
+    triangles: np.ndarray | None = None  # (H, W) colon triangle of each pixel's ray, -1: none
+    flush: bool = False
+
+
+@dataclass(frozen=True)
+class _Written:
+    """What writing frame i leaves for the sequence's own files."""
+
+    labels: tuple[int, float, float, float]  # flush; drop, debris and film share of the view
+    seen: np.ndarray  # colon triangles any pixel's primary ray hit
+    seen_clear: np.ndarray  # … outside a flush, through no drop or debris
 
 
 @dataclass(frozen=True)
@@ -238,8 +257,9 @@ class _FrameMaker:
         clean = _to_u8(img)
         depth = rendered.depth_mm
         alive = [b for b in self.scene.blobs if b.active(i)]
+        tris = rendered.triangles
         if not (alive or self.envelope[i] > 0):
-            return _Frame(clean, clean, depth, None, None)
+            return _Frame(clean, clean, depth, None, None, triangles=tris)
         deg = clean.astype(np.float32) * (1.0 / 255.0)
         drop = debris = film = None
         if alive:
@@ -258,11 +278,11 @@ class _FrameMaker:
         if self.envelope[i] > 0:
             deg = apply_flush(deg, float(self.envelope[i]), self.flush_rngs[i])
         deg[~view] = 0.0
-        return _Frame(clean, _to_u8(deg), depth, drop, debris, film)
+        return _Frame(clean, _to_u8(deg), depth, drop, debris, film, tris,
+                      bool(self.envelope[i] > 0))
 
-    def write(self, i: int, seq_dir: Path, gt_dir: Path) -> tuple[int, float, float, float]:
-        """Write frame i's files; returns its labels (flush; drop, debris and film share of the
-        view)."""
+    def write(self, i: int, seq_dir: Path, gt_dir: Path) -> _Written:
+        """Write frame i's files; returns its labels and the triangles it saw."""
         f = self.make(i)
         mask = np.zeros((self.spec.height, self.spec.width), np.uint8)
         if f.drop is not None:
@@ -279,7 +299,25 @@ class _FrameMaker:
         fd = float(f.drop.sum()) / self.n_view if f.drop is not None else 0.0
         fb = float(f.debris.sum()) / self.n_view if f.debris is not None else 0.0
         fm = float(f.film.sum()) / self.n_view if f.film is not None else 0.0
-        return int(self.envelope[i] > 0), fd, fb, fm
+        tri = f.triangles
+        seen = np.unique(tri[tri >= 0])
+        if f.flush:
+            clear = np.zeros(0, np.int64)
+        else:
+            hidden = f.drop | f.debris if f.drop is not None else np.zeros(tri.shape, bool)
+            clear = np.unique(tri[(tri >= 0) & ~hidden])
+        return _Written((int(self.envelope[i] > 0), fd, fb, fm), seen, clear)
+
+
+def _write_coverage(dataset_path: Path, clear_path: Path, colon: ColonMesh,
+                    written: list[_Written]) -> None:
+    """The colon mesh (as ray-cast) with each face flagged observed, in C3VDv2's convention."""
+    faces = colon.triangles
+    for path, attr in ((dataset_path, "seen"), (clear_path, "seen_clear")):
+        observed = np.zeros(len(faces), bool)
+        for w in written:
+            observed[getattr(w, attr)] = True
+        write_coverage_obj(path, colon.vertices, faces, observed)
 
 
 def _write_mesh(path: Path, colon: ColonMesh, texture: MucosaTexture) -> None:

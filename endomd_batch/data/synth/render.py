@@ -44,6 +44,9 @@ class RenderedFrame:
     image: np.ndarray  # (H, W, 3) float32 display RGB in [0, 1], no noise, corners black
     depth_mm: np.ndarray  # (H, W) float64 z-depth along +z, 0 = no hit or masked corner
     normals: np.ndarray | None  # (H, W, 3) float32 camera-frame unit normals, 0 where no hit
+    # (H, W) int64 index of the colon triangle each pixel's primary ray hit, -1 where none or
+    # outside the view (the coverage ground truth)
+    triangles: np.ndarray | None = None
 
 
 class Renderer:
@@ -91,7 +94,9 @@ class Renderer:
     def render(self, c2w: np.ndarray, nthreads: int = 0, normals: bool = False) -> RenderedFrame:
         """Render at camera-to-world pose `c2w`; `nthreads` for the ray caster (0: all)."""
         h, w = self.intr.height, self.intr.width
-        t32, hit, attr = self._cast(c2w, nthreads)
+        t32, hit, attr, prim = self._cast(c2w, nthreads)
+        tri_img = np.full(h * w, -1, np.int64)
+        tri_img[self.index] = np.where(hit, prim, -1)
         nx, ny, nz = _camera_normals(c2w[:3, :3], attr)
         col = _tone(self._radiance(t32, hit, attr, nx, ny, nz))
         image = np.zeros((h * w, 3), np.float32)
@@ -106,11 +111,12 @@ class Renderer:
             nrm_img[self.index] = cam_n
             nrm_img = nrm_img.reshape(h, w, 3)
         return RenderedFrame(image=image.reshape(h, w, 3), depth_mm=depth.reshape(h, w),
-                             normals=nrm_img)
+                             normals=nrm_img, triangles=tri_img.reshape(h, w))
 
-    def _cast(self, c2w: np.ndarray, nthreads: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(ray parameter t of the hit (0: none), hit, (5, P) interpolated ℓ, arc, world normal)
-        of every in-view pixel's ray at pose `c2w`."""
+    def _cast(self, c2w: np.ndarray, nthreads: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(ray parameter t of the hit (0: none), hit, (5, P) interpolated ℓ, arc, world normal,
+        triangle hit (0 where none)) of every in-view pixel's ray at pose `c2w`."""
         n = len(self.index)
         rot, origin = c2w[:3, :3], c2w[:3, 3]
         rays6 = np.empty((n, 6), np.float32)  # per call: render() may run in several threads
@@ -130,7 +136,7 @@ class Renderer:
         attr = np.take(self.attrs, tri[0], axis=0) * (1.0 - w1 - w2)
         attr += np.take(self.attrs, tri[1], axis=0) * w1
         attr += np.take(self.attrs, tri[2], axis=0) * w2
-        return t32, hit, np.ascontiguousarray(attr.T)  # (5, P): ℓ, arc, normal
+        return t32, hit, np.ascontiguousarray(attr.T), prim  # attr (5, P): ℓ, arc, normal
 
     def _radiance(self, t32: np.ndarray, hit: np.ndarray, attr: np.ndarray, nx: np.ndarray,
                   ny: np.ndarray, nz: np.ndarray) -> np.ndarray:

@@ -79,6 +79,13 @@ class SynthSpec(BaseModel):
         description="camera path length across each flush (last clean frame before to first "
         "clean frame after); None: the ordinary speed profile",
     )
+    retreat_mm: float = Field(
+        0.0, ge=0.0, le=500.0, description="the camera backs up this far (path length) once, "
+        "still looking ahead, then advances again over the same wall; 0: it only advances"
+    )
+    retreat_at: float = Field(
+        0.6, ge=0.05, le=0.95, description="where the retreat starts, as a share of the frames"
+    )
     depth_corruption: bool = Field(
         False,
         description="corrupt depth where the lens is covered (seen through drops, debris at "
@@ -249,5 +256,5 @@ LATER_FIELDS = (
     "film_count", "film_radius", "film_haze", "film_blur", "refracting_drop_count",
     "sliding_drop_count", "slide_speed", "slide_direction_deg", "drop_magnification",
     "drop_inverted", "stuck_drop_count", "stuck_debris_count", "artefact_radius_range",
-    "depth_corruption_mode",
+    "depth_corruption_mode", "retreat_mm", "retreat_at",
 )

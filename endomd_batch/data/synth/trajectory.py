@@ -36,13 +36,15 @@ class Trajectory:
 
 
 def plan_steps(rng: np.random.Generator, frames: int, median_mm: float, max_mm: float,
-               flush_intervals: list[tuple[int, int]], flush_travel_mm: float | None
-               ) -> np.ndarray:
-    """(frames-1,) path length between consecutive frames: log-normal, smooth in time.
+               flush_intervals: list[tuple[int, int]], flush_travel_mm: float | None,
+               retreat_mm: float = 0.0, retreat_at: float = 0.6) -> np.ndarray:
+    """(frames-1,) signed path length between consecutive frames: log-normal, smooth in time.
 
     The median over the ordinary steps equals `median_mm`, none exceeds `max_mm`. With
     `flush_travel_mm`, the steps from the last clean frame before each flush to the first clean
-    frame after it share that distance equally.
+    frame after it share that distance equally. With `retreat_mm`, the steps from frame
+    `retreat_at`·frames on are negated until the camera has backed up that far (at most as far
+    as it had come).
     """
     n = frames - 1
     if n <= 0:
@@ -62,12 +64,26 @@ def plan_steps(rng: np.random.Generator, frames: int, median_mm: float, max_mm: 
         for start, stop in flush_intervals:
             lo, hi = max(start - 1, 0), min(stop, n)
             steps[lo:hi] = flush_travel_mm / (stop - start + 1)
+    if retreat_mm > 0 and n > 1:
+        a = min(int(round(retreat_at * n)), n - 1)
+        budget = min(retreat_mm, 0.9 * float(steps[:a].sum()))
+        back = np.cumsum(steps[a:])
+        b = a + int(np.searchsorted(back, budget)) + 1
+        steps[a:b] *= -1.0
     return steps
+
+
+def reach(steps: np.ndarray) -> float:
+    """The farthest path length the camera gets from its start (the total when it only
+    advances)."""
+    if (steps >= 0).all():
+        return float(steps.sum())
+    return float(np.concatenate([[0.0], np.cumsum(steps)]).max())
 
 
 def colon_span(steps: np.ndarray) -> tuple[float, float]:
     """Centreline arc-length range [start, stop] a colon must cover for these steps."""
-    total = float(steps.sum())
+    total = reach(steps)
     # the offset path can be shorter than the centreline on the inside of bends
     return -25.0, total / 0.8 + 150.0
 
@@ -76,7 +92,7 @@ def build_trajectory(rng: np.random.Generator, colon: ColonMesh, steps: np.ndarr
                      wobble_mm: float, wobble_deg: float, roll_deg: float) -> Trajectory:
     """Camera-to-world poses of a camera advancing `steps` mm per frame down the lumen."""
     r_off, r_ang = rng.spawn(2)
-    total = float(steps.sum())
+    total = reach(steps)
     ell_hi = min(colon.ell[-1] - LOOK_AHEAD_MM - 1.0, total / 0.8 + 10.0)
     ell_dense = np.arange(0.0, ell_hi, PATH_STEP_MM)
     c, _, nrm, bin_ = colon.frame_at(ell_dense)
@@ -94,7 +110,7 @@ def build_trajectory(rng: np.random.Generator, colon: ColonMesh, steps: np.ndarr
     path = c + off[:, :1] * nrm + off[:, 1:] * bin_
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
     dist = np.concatenate([[0.0], np.cumsum(steps)])
-    if dist[-1] > arc[-1]:
+    if dist.max() > arc[-1]:
         raise ValueError("colon model too short for the planned trajectory")
     ell_t = np.interp(dist, arc, ell_dense)
     centres = np.stack([np.interp(dist, arc, path[:, i]) for i in range(3)], axis=-1)
