@@ -16,6 +16,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
+from endomd_batch.coverage.settings import CoverageSettings
 from endomd_batch.data.settings import IngestSettings
 from endomd_batch.evaluate.settings import EvaluationSettings
 from endomd_batch.export.settings import ExportSettings
@@ -40,6 +41,7 @@ from endomd_batch.splat.settings import (
 
 __all__ = [
     "CheckpointSettings",
+    "CoverageSettings",
     "DecompositionSettings",
     "DensifySettings",
     "EndoMDConfig",
@@ -82,6 +84,7 @@ class EndoMDConfig(Section):
     prune: PruneSettings = Field(default_factory=PruneSettings)
     evaluation: EvaluationSettings = Field(default_factory=EvaluationSettings)
     export: ExportSettings = Field(default_factory=ExportSettings)
+    coverage: CoverageSettings = Field(default_factory=CoverageSettings)
 
     @model_validator(mode="after")
     def _device_name(self) -> EndoMDConfig:

@@ -133,11 +133,17 @@ class FileProblem:
 def stage_writes_files(stage: str, config: dict | None) -> bool:
     """Whether a finished job of `stage` run with `config` (a resolved config, model_dump in
     json mode) leaves files to record: every stage with files in the contract, except an export
-    with the mesh disabled (it writes nothing and removes an earlier mesh)."""
+    with the mesh disabled (it writes nothing and removes an earlier mesh), and a coverage stage
+    disabled or without a mesh to ray-cast."""
     if not stage_files(stage, refine_enabled(config)):
         return False
-    if stage == "export" and config is not None:
-        return bool(config.get("export", {}).get("mesh", True))
+    if config is None:
+        return True
+    mesh = bool(config.get("export", {}).get("mesh", True))
+    if stage == "export":
+        return mesh
+    if stage == "coverage":
+        return mesh and bool(config.get("coverage", {}).get("enabled", True))
     return True
 
 

@@ -10,7 +10,7 @@ from typing import Any
 
 from endomd_batch.job.records import OutputRecord
 
-STAGES = ("ingest", "match", "slam", "refine", "export", "evaluate")
+STAGES = ("ingest", "match", "slam", "refine", "export", "coverage", "evaluate")
 
 Progress = Callable[[int, int | None], None]
 

@@ -1,4 +1,5 @@
-"""The six stages of one sequence as jobs: ingest → match → slam → refine → export → evaluate.
+"""The seven stages of one sequence as jobs: ingest → match → slam → refine → export → coverage →
+evaluate.
 
 A job is a JSON-able `JobSpec` (what the ledger stores and Ray ships); `execute` runs it in
 whatever process holds it and returns a `JobResult` — it never touches the ledger, and writes only
@@ -35,6 +36,7 @@ from endomd_batch.fingerprints import (
 from endomd_batch.job.records import Damage, describe, record, verify
 from endomd_batch.job.spec import JobResult, JobSpec, Progress, Recorded
 from endomd_batch.outputs_contract import (
+    COVERAGE_GT_NAME,
     MASK_DIR,
     ONLINE_DIR,
     RENDERS_NAME,
@@ -118,6 +120,7 @@ def _cache_path(cfg, store_path: Path) -> Path:
 
 
 def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    from endomd_batch.data.coverage_gt import keep_coverage_mesh
     from endomd_batch.data.framestore import FrameStore
     from endomd_batch.data.ingest import FrameRange, ingest_sequence
 
@@ -126,11 +129,14 @@ def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None)
     out = Path(spec.out_dir)
     # ingest decides "current" from the sources; a store that is not what this job recorded
     # (truncated, replaced) is rebuilt whatever they say
-    damage = [] if spec.force else verify(out, recorded.outputs)
+    # (the kept coverage mesh is refreshed from the source below: no reason to rebuild the store)
+    damage = [] if spec.force else [d for d in verify(out, recorded.outputs)
+                                    if d.path != COVERAGE_GT_NAME]
     res = ingest_sequence(Path(spec.seq_dir), SequenceOutputs(out).frame_store, cfg.ingest,
                           frames=frames,
                           sequence_id=spec.seq_id, force=spec.force or bool(damage),
                           progress=progress)
+    keep_coverage_mesh(Path(spec.seq_dir), SequenceOutputs(out).coverage_gt)
     with FrameStore(res.store_path) as store:
         fingerprint = store.attrs.get("input_fingerprint")
     ch = ingest_config_hash(spec.config["ingest"], spec.frames)
@@ -263,12 +269,40 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
     return _Done("ran", ih, ch, note=note, repair=_repair(damage))
 
 
+def _run_coverage(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+    from endomd_batch.coverage.compute import compute_coverage
+
+    outs = SequenceOutputs(spec.out_dir)
+    files = [outs.coverage_json, outs.coverage_ply, outs.coverage_obj, outs.coverage_map]
+    ih = hash_json([_store_hash(outs.frame_store),
+                    hash_files([outs.mesh, outs.trajectory, outs.frames_csv]),
+                    hash_tree_stat(outs.masks)])
+    ch = hash_json({"coverage": spec.config["coverage"]})
+    cfg = _config(spec)
+    if not (cfg.coverage.enabled and cfg.export.mesh):
+        # outputs of an earlier run with other settings are no outputs of this one
+        stale = [p for p in files if p.is_file()]
+        for p in stale:
+            p.unlink()
+        why = ("disabled (coverage.enabled: false)" if not cfg.coverage.enabled
+               else "no mesh.ply to ray-cast (export.mesh: false)")
+        return _Done("ran", ih, ch, note=f"coverage {why}"
+                     + ("; removed the coverage files of an earlier run" if stale else ""))
+    unchanged, damage = _check(recorded, ih, ch, outs.root, files, spec.force)
+    if unchanged:
+        return _Done("unchanged", ih, ch)
+    res = compute_coverage(outs.root, outs.frame_store, cfg.coverage)
+    return _Done("ran", ih, ch, note=f"coverage {res.fraction:.1%} of {res.explored_length_mm:.0f}"
+                 f" mm explored, {res.n_holes} blind spots", repair=_repair(damage))
+
+
 def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
     from endomd_batch.evaluate.sequence import evaluate_sequence
 
     outs = SequenceOutputs(spec.out_dir)
     gt = Path(spec.gt_dir) if spec.gt_dir else None
-    inputs = outs.slam_inputs_of_export + [outs.trajectory_gt, outs.mesh]
+    inputs = outs.slam_inputs_of_export + [outs.trajectory_gt, outs.mesh, outs.coverage_json,
+                                           outs.coverage_gt]
     trees = [hash_tree_stat(outs.masks), hash_tree_stat(gt)]
     online = refine_enabled(spec.config) and outs.online.is_sequence_output()
     if online:
@@ -286,7 +320,8 @@ def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | Non
 
 
 _RUNNERS = {"ingest": _run_ingest, "match": _run_match, "slam": _run_slam,
-            "refine": _run_refine, "export": _run_export, "evaluate": _run_evaluate}
+            "refine": _run_refine, "export": _run_export, "coverage": _run_coverage,
+            "evaluate": _run_evaluate}
 
 
 _DISK_FULL = ("No space left on device", "File too large", "Disk quota exceeded",
