@@ -15,6 +15,7 @@ from endomd_batch.atomic import write_text_atomic
 from endomd_batch.config import EndoMDConfig, load_config
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.errors import InputError
+from endomd_batch.evaluate.coverage import coverage_metrics
 from endomd_batch.evaluate.groundtruth import GroundTruth, default_gt_dir, load_groundtruth
 from endomd_batch.evaluate.image import mask_scores, psnr, ssim, ssim_description
 from endomd_batch.evaluate.lpips import lpips_metric
@@ -24,6 +25,7 @@ from endomd_batch.evaluate.trajectory import associate, ate, rpe
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import read_tum
 from endomd_batch.outputs_contract import (
+    GT_CLEAR_COVERAGE_NAME,
     MASK_DIR,
     METRICS_NAME,
     RENDERS_NAME,
@@ -246,6 +248,20 @@ def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
     return _images_section(acc, len(frames), ev, lp), _transient_section(acc, tr, gt, ev)
 
 
+def _coverage(outs: SequenceOutputs, store: FrameStore, gt: GroundTruth | None,
+              trajectory: dict, store_path: Path) -> dict:
+    """metrics.json's `coverage`, against the generator's clear-lens truth and the dataset's
+    own coverage mesh (kept beside the store by ingest) where present."""
+    truths = [("dataset", SequenceOutputs(store_path.parent).coverage_gt)]
+    if gt is not None:
+        truths.insert(0, ("clear_lens", gt.root / GT_CLEAR_COVERAGE_NAME))
+    align = trajectory.get("alignment_gt_from_est")
+    map_from_world = None
+    if align is not None and store.poses_gt is not None:
+        map_from_world = np.linalg.inv(store.poses_gt[0] @ np.asarray(align, np.float64))
+    return coverage_metrics(outs.coverage_json, truths, map_from_world)
+
+
 def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
                       gt_dir: Path | None = None, *, store_path: Path | None = None) -> dict:
     """Evaluate one sequence output folder; writes and returns its metrics.json content.
@@ -277,9 +293,10 @@ def evaluate_sequence(out_dir: Path, cfg: EndoMDConfig | None = None,
             gt = load_groundtruth(gt_dir, store) if gt_dir is not None else None
             metrics["images"], metrics["transient_masks"] = image_metrics(
                 out_dir, store, cfg, gt, rows)
+            metrics["coverage"] = _coverage(outs, store, gt, metrics["trajectory"], store_path)
     else:
         reason = f"no frame store at {store_path}"
-        metrics["images"] = metrics["transient_masks"] = _unavailable(reason)
+        metrics["images"] = metrics["transient_masks"] = metrics["coverage"] = _unavailable(reason)
     metrics["ground_truth"] = str(gt.root) if gt is not None else None
     metrics["gate"] = gate_metrics(rows, gt)
     run_info_path = outs.run_info

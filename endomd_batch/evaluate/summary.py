@@ -29,6 +29,7 @@ COLUMNS: tuple[tuple[str, tuple[str, ...], str, int], ...] = (
     ("rpe_trans_rmse_mm", ("trajectory", "rpe_trans_rmse_mm"), "RPE (mm)", 3),
     ("mask_iou", ("transient_masks", "no_flush", "iou"), "mask IoU", 3),
     ("mask_f1", ("transient_masks", "no_flush", "f1"), "mask F1", 3),
+    ("coverage", ("coverage", "fraction"), "coverage", 3),
     ("gate_precision", ("gate", "precision"), "gate P", 3),
     ("gate_recall", ("gate", "recall"), "gate R", 3),
     ("tracking_s_per_frame", ("runtime", "tracking_s_per_frame"), "track s/frame", 3),

@@ -35,6 +35,7 @@ from endomd_batch.outputs_contract import (
     SequenceOutputs,
 )
 from endomd_batch.report.assets import PLOTLY_JS, write_plotly_js
+from endomd_batch.report.coverage import coverage_section
 from endomd_batch.report.failures import SequenceState, ledger_states
 from endomd_batch.report.refine import refine_cell, refine_section
 from endomd_batch.report.thumbnails import VIEWS, write_thumbnails
@@ -298,7 +299,8 @@ def sequence_page(seq_dir: Path, page_dir: Path, state: SequenceState | None = N
     failed = (f'<p class="error"><b>{"FAILED" if state.failed else "Not finished"}</b> — '
               f"{html.escape(state.message)}</p>" if state is not None else "")
     body = (f'<p><a href="../index.html">← cohort</a></p><h1>Sequence {sid}</h1>\n' + failed
-            + view + refine_section(seq_dir) + colours_note(cfg) + lens + "<h2>Figures</h2>"
+            + view + refine_section(seq_dir) + coverage_section(seq_dir, page_dir, m)
+            + colours_note(cfg) + lens + "<h2>Figures</h2>"
             + "\n".join(figs)
             + "<h2>Metrics</h2>" + _metrics_table(m)
             + '<p class="note">All figures: <code>metrics.json</code> in the sequence folder.</p>')

@@ -41,6 +41,7 @@ class SceneData:
     gt: np.ndarray | None  # (M, 3) ground-truth centres in the map's frame
     poses: dict[int, np.ndarray]  # frame → camera-to-world
     mesh_decimation: str | None = None  # how the mesh was brought within the budget (None: not)
+    blind: tuple[np.ndarray, np.ndarray] | None = None  # coverage.ply's unobserved triangles
 
 
 def decimation_method(n_in: int, max_triangles: int) -> str | None:
@@ -124,7 +125,24 @@ def scene_data(out_dir: Path, metrics: dict, max_triangles: int = MAX_TRIANGLES,
     frames = [int(round(t)) for t in ts_e]
     return SceneData(mesh, n_tri, pts, n_pts, P[:, :3, 3], frames,
                      gt_in_map_frame(out_dir, metrics, ts_e, P), dict(zip(frames, P)),
-                     decimation_method(n_tri, max_triangles) if mesh is not None else None)
+                     decimation_method(n_tri, max_triangles) if mesh is not None else None,
+                     blind_triangles(outs.coverage_ply))
+
+
+def blind_triangles(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(vertices, triangles) of the coverage tube where no corner was observed; None without a
+    readable coverage.ply or without blind spots."""
+    from endomd_batch.coverage.ply_io import read_coverage_ply
+    from endomd_batch.errors import InputError
+
+    if not path.is_file():
+        return None
+    try:
+        v, f, obs = read_coverage_ply(path)
+    except InputError:
+        return None
+    f = f[~obs[f].any(axis=1)]
+    return (v, f) if len(f) else None
 
 
 def _typed(a: np.ndarray) -> dict:
@@ -191,6 +209,13 @@ def _heavy_traces(data: SceneData) -> list[dict]:
             vertexcolor=_hex(c), name=f"mesh ({len(t)} triangles)", showlegend=True,
             legendgroup="mesh", hoverinfo="skip", flatshading=False, opacity=MESH_OPACITY,
             lighting=dict(ambient=0.7, diffuse=0.4, specular=0.0, roughness=1.0, fresnel=0.0)))
+    if data.blind is not None:
+        v, t = data.blind
+        heavy.append(dict(
+            type="mesh3d", scene="scene", x=_typed(v[:, 0]), y=_typed(v[:, 1]),
+            z=_typed(v[:, 2]), i=_typed(t[:, 0]), j=_typed(t[:, 1]), k=_typed(t[:, 2]),
+            color="#d62728", opacity=0.55, name="blind spots (coverage)", showlegend=True,
+            legendgroup="blind", hoverinfo="skip", flatshading=True))
     if data.points is not None:
         p, c = data.points
         heavy.append(dict(

@@ -1,0 +1,124 @@
+"""Coverage against ground truth: a coverage mesh in C3VDv2's convention (the dataset's own, kept
+by ingest, or the generator's clear-lens one), brought into the map frame by the trajectory's
+Umeyama alignment and laid on the tool's unrolled grid over the explored length.
+
+Reported per truth: the fraction's error, the IoU of the blind cells, the recall of true holes
+≥ `HOLE_MM2` (found when a listed predicted hole overlaps it) and the predicted holes of that
+size that overlap no true blind cell, per 100 mm of colon.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from endomd_batch.coverage.compute import centreline_of
+from endomd_batch.coverage.holes import find_holes
+from endomd_batch.coverage.obj_io import read_coverage_obj
+from endomd_batch.errors import InputError
+
+HOLE_MM2 = 10.0
+FAR_FACE = 2.5  # true faces farther from the centreline than this × the median wall radius
+# belong to another part of the colon
+
+
+def _unavailable(reason: str) -> dict:
+    return {"available": False, "reason": reason}
+
+
+def grid_arrays(doc: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    g = doc["grid"]
+    observed = np.array([[c == "1" for c in row] for row in g["observed"]], bool)
+    labels = np.asarray(g["hole"], np.int64).reshape(observed.shape)
+    area = np.asarray(g["area_mm2"], np.float64).reshape(observed.shape)
+    s = g["s0_mm"] + np.arange(g["rows"]) * g["cell_mm"]
+    return observed, labels, area, s
+
+
+def truth_on_grid(doc: dict, truth: Path, map_from_world: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, float]:
+    """(true wall area per cell, its observed part, true fraction over the explored length)."""
+    line = centreline_of(doc)
+    g = doc["grid"]
+    observed, _, area, s_cells = grid_arrays(doc)
+    v, f, obs = read_coverage_obj(truth)
+    v = v @ map_from_world[:3, :3].T + map_from_world[:3, 3]
+    tri = v[f]
+    centroid = tri.mean(axis=1)
+    face_area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                                     axis=1)
+    # only faces near the explored stretch can lie in it (a cheap cut before the k-NN)
+    lo, hi = s_cells[0] - g["cell_mm"], s_cells[-1] + g["cell_mm"]
+    pts = line.at(np.clip(s_cells, line.s[0], line.s[-1]))[0]
+    reach = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1).max() / 2 + 60.0
+    near = np.linalg.norm(centroid - pts.mean(axis=0), axis=1) < reach
+    s, angle, rho = line.locate(centroid[near])
+    row = np.floor((s - s_cells[0]) / g["cell_mm"] + 0.5).astype(np.int64)
+    col = np.floor(angle / g["cell_deg"]).astype(np.int64) % g["cols"]
+    inside = (s >= lo + g["cell_mm"] / 2) & (s < hi - g["cell_mm"] / 2)
+    wall = rho <= FAR_FACE * float(doc["median_radius_mm"])
+    keep = inside & wall & (row >= 0) & (row < g["rows"])
+    a = face_area[near][keep]
+    o = obs[near][keep]
+    cell = row[keep] * g["cols"] + col[keep]
+    n = g["rows"] * g["cols"]
+    true_area = np.bincount(cell, a, minlength=n).reshape(observed.shape)
+    true_seen = np.bincount(cell, a * o, minlength=n).reshape(observed.shape)
+    total = float(a.sum())
+    return true_area, true_seen, float((a * o).sum() / total) if total > 0 else float("nan")
+
+
+def compare(doc: dict, truth: Path, map_from_world: np.ndarray) -> dict:
+    """The figures of one coverage against one ground-truth coverage mesh."""
+    observed, labels, area, s = grid_arrays(doc)
+    true_area, true_seen, true_fraction = truth_on_grid(doc, truth, map_from_world)
+    have = true_area > 0
+    true_blind = have & (true_seen < 0.5 * true_area)
+    pred_blind = have & ~observed
+    union = int((true_blind | pred_blind).sum())
+    iou = float((true_blind & pred_blind).sum() / union) if union else 1.0
+    angles = (np.arange(observed.shape[1]) + 0.5) * doc["grid"]["cell_deg"]
+    true_labels, true_holes = find_holes(true_blind, true_area, s, angles, HOLE_MM2)
+    found = sum(bool((labels[true_labels == h.label] > 0).any()) for h in true_holes)
+    big = [h for h in doc["holes"] if h["area_mm2"] >= HOLE_MM2]
+    false = sum(not bool(true_blind[labels == h["id"]].any()) for h in big)
+    length = float(doc["explored_length_mm"])
+    return {
+        "available": True,
+        "truth": str(truth),
+        "fraction_true": round(true_fraction, 6),
+        "fraction_error": round(float(doc["fraction"]) - true_fraction, 6),
+        "blind_iou": round(iou, 6),
+        "true_holes": len(true_holes),
+        "holes_found": found,
+        "hole_recall": round(found / len(true_holes), 6) if true_holes else None,
+        "false_holes": false,
+        "false_holes_per_100mm": round(100.0 * false / length, 4) if length > 0 else None,
+        "hole_min_mm2": HOLE_MM2,
+        "cells_with_truth": round(float(have.mean()), 6),
+    }
+
+
+def coverage_metrics(coverage_json: Path, truths: list[tuple[str, Path]],
+                     map_from_world: np.ndarray | None) -> dict:
+    """metrics.json's `coverage`: the stage's figures and, per truth present, the comparison."""
+    if not coverage_json.is_file():
+        return _unavailable("no coverage.json (coverage stage not run, disabled or failed)")
+    try:
+        doc = json.loads(coverage_json.read_text())
+    except (OSError, ValueError):
+        raise InputError("not a readable JSON file", coverage_json) from None
+    out = {"available": True}
+    out.update({k: doc[k] for k in ("fraction", "explored_length_mm", "wall_area_mm2",
+                                    "observed_area_mm2", "measured_fraction", "median_radius_mm",
+                                    "frames_used", "n_holes", "holes")})
+    for name, path in truths:
+        if not path.is_file():
+            continue
+        if map_from_world is None:
+            out[f"vs_{name}"] = _unavailable("no ground-truth trajectory to align the truth by")
+            continue
+        out[f"vs_{name}"] = compare(doc, path, map_from_world)
+    return out
