@@ -1,5 +1,5 @@
-"""The loop's mutable state in one dataclass, its checkpoint form, and the `Outcome` of one
-frame that the loop commits to it.
+"""The loop's mutable state in one dataclass, its checkpoint form, the `Outcome` of one frame
+that the loop commits to it, and the transition table `next_mode` that the commit follows.
 
 Every field of `LoopState` names the codec that writes it as tensors and plain values (no pickle
 on load: torch.load(weights_only=True)) and reads it back; `encode_state` and `decode_state`
@@ -43,6 +43,54 @@ class Outcome:
     track: TrackResult | None  # the track that decided it (see FrameLog); None: no track
     reliable: bool
     chain: list[tuple[int, np.ndarray]] | None = None  # the chain after it (None: unchanged)
+
+
+class Keyframing(Enum):
+    """Whether a committed frame becomes a keyframe."""
+
+    ALWAYS = "always"  # the first frame, and a recovered one (a new reference for what follows)
+    IF_NEEDED = "if_needed"  # a tracked frame: the keyframe policy decides (ρ, baseline)
+    NEVER = "never"  # a lost frame: nothing reliable to keep
+
+
+@dataclass(frozen=True)
+class Transition:
+    """What committing one frame does beyond recording its pose: the mode after it, and the
+    edits of the trajectory and memory that the change of mode asks for."""
+
+    mode: Mode
+    keyframe: Keyframing
+    starts_lost: bool = False  # the frame is the first lost one (the blind interval opens)
+    fills_blind: bool = False  # recovered: interpolate the blind frames' poses up to this one
+    reanchors: bool = False  # the chain's frames take their frame-to-frame poses (`_reanchor`)
+
+
+# (mode, path) → transition. TRACKING with the gate closed tries to recover within the same
+# frame (the TRACKING handler falls through into the LOST one), so it can end RELOCALIZED or
+# REANCHORED without a blind interval. A pair not listed is never produced by the handlers.
+_TRANSITIONS: dict[tuple[Mode, FramePath], Transition] = {
+    (Mode.INIT, FramePath.INIT): Transition(Mode.TRACKING, Keyframing.ALWAYS),
+    (Mode.TRACKING, FramePath.TRACKED): Transition(Mode.TRACKING, Keyframing.IF_NEEDED),
+    (Mode.TRACKING, FramePath.RELOCALIZED): Transition(Mode.TRACKING, Keyframing.ALWAYS),
+    (Mode.TRACKING, FramePath.REANCHORED): Transition(Mode.TRACKING, Keyframing.ALWAYS,
+                                                      reanchors=True),
+    (Mode.TRACKING, FramePath.LOST): Transition(Mode.LOST, Keyframing.NEVER, starts_lost=True),
+    (Mode.LOST, FramePath.RELOCALIZED): Transition(Mode.TRACKING, Keyframing.ALWAYS,
+                                                   fills_blind=True),
+    (Mode.LOST, FramePath.REANCHORED): Transition(Mode.TRACKING, Keyframing.ALWAYS,
+                                                  fills_blind=True, reanchors=True),
+    (Mode.LOST, FramePath.LOST): Transition(Mode.LOST, Keyframing.NEVER),
+}
+
+
+def next_mode(mode: Mode, outcome: Outcome) -> Transition:
+    """The loop's transition table: what committing `outcome` in `mode` does. A frame is
+    reliable exactly when its path is not LOST."""
+    t = _TRANSITIONS.get((mode, outcome.path))
+    if t is None or outcome.reliable != (outcome.path is not FramePath.LOST):
+        raise ValueError(f"no transition from {mode.name} on a {outcome.path.value} frame "
+                         f"(reliable={outcome.reliable})")
+    return t
 
 
 class Restore:

@@ -2,9 +2,9 @@
 
 Per frame (paper sec. 3.1, with the recovery the hard case needs), `SlamSystem.process` picks
 the handler of the current mode, which returns an `Outcome` (pose, path, the track that decided
-it, reliable); `_commit` is the one place that applies it (trajectory, mode, chain, keyframes);
-then the lens evidence is updated, the frame is mapped, its transient render handed on and its
-row logged.
+it, reliable); `_commit` is the one place that applies it (trajectory, mode, chain, keyframes),
+following the transition table `next_mode` (slam/loop_state.py); then the lens evidence is
+updated, the frame is mapped, its transient render handed on and its row logged.
 
 INIT      the first frame is the first keyframe, at the identity.
 TRACKING  match against the reference keyframe (`_track`), weight the matches by the previous
@@ -51,12 +51,14 @@ from endomd_batch.slam.frame_log import FrameLog, FramePath, SlamResult, Transie
 from endomd_batch.slam.gate import gate, maps_static
 from endomd_batch.slam.lens import LensEvidence, LensMaps
 from endomd_batch.slam.loop_state import (
+    Keyframing,
     LoopState,
     Mode,
     Outcome,
     Restore,
     decode_state,
     encode_state,
+    next_mode,
 )
 from endomd_batch.slam.mapper import (
     COVERED_ALPHA_MIN,
@@ -169,35 +171,30 @@ class SlamSystem:
 
     # -- the one place that commits a frame's outcome -----------------------------------------
     def _commit(self, f: Frame, img: MatchImage, o: Outcome) -> bool:
-        """Apply an outcome: trajectory, chain, mode and keyframes. Returns whether the frame
-        became a keyframe."""
+        """Apply an outcome as `next_mode` says: trajectory, chain, mode and keyframes. Returns
+        whether the frame became a keyframe."""
         s = self.state
+        t = next_mode(s.mode, o)
         if o.chain is not None:
             s.chain = o.chain
-        if o.path is FramePath.REANCHORED:
+        if t.reanchors:
             self._reanchor()
         s.poses.append(o.pose)
         s.reliable.append(o.reliable)
         idx = len(s.poses) - 1
-        if o.path is FramePath.INIT:
-            self._make_keyframe(f, img, o.pose)
-            self._accept(o.pose)
-            s.mode = Mode.TRACKING
-            return True
-        if not o.reliable:
-            if s.mode is Mode.TRACKING:
-                s.mode, s.lost_since = Mode.LOST, idx
-            return False
-        if s.mode is Mode.LOST:
+        if t.fills_blind:
             self._fill_lost_interval(idx)
-            s.mode = Mode.TRACKING
-        s.lost_since, s.chain = None, []
-        self._accept(o.pose)
-        if o.path in (FramePath.RELOCALIZED, FramePath.REANCHORED) \
-                or self._needs_keyframe(o.pose, o.track.rho):
+        if t.starts_lost:
+            s.lost_since = idx
+        if o.reliable:
+            s.lost_since, s.chain = None, []
+            self._accept(o.pose)
+        s.mode = t.mode
+        keyframe = t.keyframe is Keyframing.ALWAYS or (
+            t.keyframe is Keyframing.IF_NEEDED and self._needs_keyframe(o.pose, o.track.rho))
+        if keyframe:
             self._make_keyframe(f, img, o.pose)
-            return True
-        return False
+        return keyframe
 
     def _reanchor(self) -> None:
         """The chain's frames follow their frame-to-frame motion from its first frame's pose;
