@@ -3,8 +3,8 @@
 Per frame (paper sec. 3.1, with the recovery the hard case needs), `SlamSystem.process` picks
 the handler of the current mode, which returns an `Outcome` (pose, path, the track that decided
 it, reliable); `_commit` is the one place that applies it (trajectory, mode, chain, keyframes),
-following the transition table `next_mode` (slam/loop_state.py); then the lens evidence is
-updated, the frame is mapped, its transient render handed on and its row logged.
+following the transition table `next_mode` (slam/loop_state.py); then (slam/frame_tail.py) the
+lens evidence is updated, the frame is mapped, its transient render handed on and its row logged.
 
 INIT      the first frame is the first keyframe, at the identity.
 TRACKING  match against the reference keyframe (`_track`), weight the matches by the previous
@@ -34,8 +34,6 @@ while their frame is in the mapping window.
 
 from __future__ import annotations
 
-import dataclasses
-import time
 from collections.abc import Callable
 from typing import Protocol
 
@@ -48,8 +46,16 @@ from endomd_batch.device import resolve_device
 from endomd_batch.geometry.se3 import inv, rotation_angle_deg
 from endomd_batch.matching.base import Matches, MatchImage
 from endomd_batch.slam.frame_log import FrameLog, FramePath, SlamResult, TransientFrame
+from endomd_batch.slam.frame_tail import (
+    FrameMapping,
+    FrameTailRecord,
+    Stopwatch,
+    covered_fraction,
+    frame_log,
+    transient_frame,
+)
 from endomd_batch.slam.gate import gate, maps_static
-from endomd_batch.slam.lens import LensEvidence, LensMaps
+from endomd_batch.slam.lens import LensEvidence
 from endomd_batch.slam.loop_state import (
     Keyframing,
     LoopState,
@@ -60,13 +66,7 @@ from endomd_batch.slam.loop_state import (
     encode_state,
     next_mode,
 )
-from endomd_batch.slam.mapper import (
-    COVERED_ALPHA_MIN,
-    MapperSettings,
-    MapStats,
-    MapView,
-    StaticMapper,
-)
+from endomd_batch.slam.mapper import MapperSettings, StaticMapper
 from endomd_batch.slam.memory import Keyframe, KeyframeBank
 from endomd_batch.slam.motion import interpolate, map_search_path, mean_velocity, prior_step
 from endomd_batch.slam.relocalize import (
@@ -106,6 +106,7 @@ class SlamSystem:
         self.on_transient = on_transient
         le = cfg.decomposition.lens_evidence
         self.lens = LensEvidence(le, self.K, width, height) if le.enabled else None
+        self.mapping = FrameMapping(cfg, self.mapper, self.lens, self.device)
         self._handlers = {Mode.INIT: self._initialize, Mode.TRACKING: self._track_reference,
                           Mode.LOST: self._recover}
 
@@ -120,20 +121,31 @@ class SlamSystem:
 
     # -- the loop -----------------------------------------------------------------------------
     def process(self, f: Frame) -> FrameLog:
-        t0 = time.perf_counter()
+        watch = Stopwatch(self.device)  # synchronizes: relocalization renders run asynchronously
         img, dv = MatchImage(f.position, f.rgb), DepthView(f.depth, f.valid)
-        outcome = self._handlers[self.state.mode](img, dv)
-        is_kf = self._commit(f, img, outcome)
-        self._synchronize()  # relocalization renders run asynchronously
-        track_ms = (time.perf_counter() - t0) * 1000.0
+        with watch.part("track"):
+            outcome = self._handlers[self.state.mode](img, dv)
+            keyframe = self._commit(f, img, outcome)
+        s = self.state
         mapped = maps_static(outcome.reliable, self.cfg.memory.enabled)
-        lens, lens_ms = self._update_lens(f, outcome)
-        stats, map_ms = self._map(f, outcome.pose, is_kf, static=mapped, lens=lens)
-        fraction = self._transient_out(f, lens)
-        self.state.prev = (img, dv)
-        log = self._log(f, outcome, is_kf, mapped, (track_ms, lens_ms + map_ms), stats, fraction,
-                        None if lens is None else float(lens.lens_mask.mean()))
-        self.state.logs.append(log)
+        with watch.part("map"):  # the lens evidence counts as mapping
+            lens = self.mapping.update_lens_evidence(f, outcome)
+            stats = self.mapping.map_frame(f, outcome.pose, mapped, lens, s.window,
+                                           joins_window=keyframe)
+        rendered = self.mapper.transient_render(f.position)
+        # frees the sets of the frames outside the mapping window (this one's rendered first)
+        self.mapper.release_transients(v.position for v in s.window)
+        handed = transient_frame(f, rendered, lens, self.camera)
+        if rendered is not None:
+            s.transient_alpha_prev = handed.alpha  # Eq. 1's weights for the next frame
+        if handed is not None and self.on_transient is not None:
+            self.on_transient(handed)
+        s.prev = (img, dv)
+        log = frame_log(f, outcome, keyframe, FrameTailRecord(
+            mapped, stats, len(self.mapper.field),
+            None if rendered is None else covered_fraction(handed.alpha),
+            None if lens is None else float(lens.lens_mask.mean())), watch.ms)
+        s.logs.append(log)
         return log
 
     # -- the modes' handlers ------------------------------------------------------------------
@@ -281,87 +293,6 @@ class SlamSystem:
             if best is not None:
                 cands.append(best)
         return choose(cands, self._passes_gate)
-
-    # -- mapping and what the frame hands on --------------------------------------------------
-    def _synchronize(self) -> None:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-
-    def _update_lens(self, f: Frame, o: Outcome) -> tuple[LensMaps | None, float]:
-        """Lens evidence from the frame's own pose, updated only when it is reliable; returns
-        the maps (None: evidence off) and ms (counted as mapping's: map_ms)."""
-        if self.lens is None:
-            return None, 0.0
-        t0 = time.perf_counter()
-        cur = self.lens.frame(f.position, f.rgb, f.depth, f.valid, o.pose) if o.reliable else None
-        lens = self.lens.update(f.position, cur)
-        return lens, (time.perf_counter() - t0) * 1000.0
-
-    def _map(self, f: Frame, pose: np.ndarray, is_keyframe: bool, static: bool,
-             lens: LensMaps | None) -> tuple[MapStats | None, float]:
-        """Map the frame (static + its transient set) or, when `static` is False, fit only its
-        transient set (nothing without the transient field). Returns the mapper's statistics
-        (None: nothing fitted) and ms."""
-        if not static and not self.mapper.decomposition:
-            return None, 0.0
-        t0 = time.perf_counter()
-        view = MapView.from_numpy(f.rgb, f.depth, f.valid, pose, self.device, f.position)
-        if lens is not None:
-            view.with_lens(lens.lens, lens.untrusted)
-        if static:
-            forgotten = 0 if lens is None else self.mapper.forget_lens_pixels(
-                lens.lens_mask, self.lens.last_scene, f.position,
-                self.cfg.decomposition.lens_evidence.provisional_window_frames)
-            stats = self.mapper.map_frame(view, list(self.state.window))
-            # removed while mapping the frame: the first-sight clean-up counts as pruning
-            stats = dataclasses.replace(stats, pruned=stats.pruned + forgotten)
-            if is_keyframe and self.cfg.mapping.window_keyframes > 0:
-                self.state.window.append(view)
-        else:
-            stats = self.mapper.fit_transient_only(view)
-        self._synchronize()
-        return stats, (time.perf_counter() - t0) * 1000.0
-
-    def _transient_out(self, f: Frame, lens: LensMaps | None) -> float | None:
-        """Hand on the frame's transient render (and lens evidence) to `on_transient`; returns
-        the share of pixels the transient field covers, or None without a transient field."""
-        tr = self.mapper.transient_render(f.position)
-        self.mapper.release_transients(v.position for v in self.state.window)
-        if tr is None and lens is None:
-            return None
-        h, w = self.camera.height, self.camera.width
-        if tr is None:  # lens evidence without the transient field
-            alpha = np.zeros((h, w), np.float32)
-        else:
-            alpha = tr.alpha.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
-            self.state.transient_alpha_prev = alpha
-        if self.on_transient is not None:
-            rgb = np.zeros((h, w, 3), np.float32) if tr is None else \
-                tr.rgb.clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
-            self.on_transient(TransientFrame(
-                f.position, f.index, alpha, rgb,
-                None if lens is None else lens.lens, None if lens is None else lens.lens_mask))
-        return None if tr is None else float((alpha > COVERED_ALPHA_MIN).mean())
-
-    def _log(self, f: Frame, o: Outcome, is_kf: bool, mapped: bool, ms: tuple[float, float],
-             stats: MapStats | None, transient_fraction: float | None,
-             lens_fraction: float | None) -> FrameLog:
-        if o.track is not None:
-            rho, n_valid = o.track.rho, o.track.n_valid
-        elif o.path is FramePath.INIT:  # the first frame is its own reference
-            rho, n_valid = 1.0, int(f.valid.sum())
-        else:  # a lost frame without any track to judge
-            rho, n_valid = 0.0, 0
-        return FrameLog(
-            frame=f.index, position=f.position, gate=o.reliable, rho=float(rho),
-            n_valid=int(n_valid), relocalized=o.path is FramePath.RELOCALIZED, keyframe=is_kf,
-            track_ms=ms[0], map_ms=ms[1], n_static=len(self.mapper.field), path=o.path,
-            mapped=mapped, transient_fraction=transient_fraction, lens_fraction=lens_fraction,
-            map_added=None if stats is None else stats.added,
-            map_pruned=None if stats is None else stats.pruned,
-            map_recycled=None if stats is None else stats.recycled,
-            map_loss=None if stats is None else stats.final_loss,
-        )
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict:
