@@ -22,10 +22,13 @@ def test_a_checkpoint_of_another_backend_is_refused_with_a_note(tmp_path):
     made.save(3, {"x": torch.arange(3)})
     notes: list[str] = []
     assert CheckpointStore(tmp_path, "store", "config", backend="torch").load_latest(
-        notes.append) is None
+        notes.append, lambda c: c.state) is None
     assert len(notes) == 1 and "cpp rasterizer" in notes[0] and "torch" in notes[0]
-    loaded = CheckpointStore(tmp_path, "store", "config", backend="cpp").load_latest(notes.append)
-    assert loaded is not None and loaded.n_processed == 3 and len(notes) == 1
+    found = CheckpointStore(tmp_path, "store", "config", backend="cpp").load_latest(
+        notes.append, lambda c: c.state)
+    assert found is not None and len(notes) == 1
+    loaded, state = found
+    assert loaded.n_processed == 3 and torch.equal(state["x"], torch.arange(3))
 
 
 store = store_fixture("backend", seed=3, frames=10, flush_frames=2, debris_count=0,

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from endomd_batch.checkpoint_codec import Restore
 from endomd_batch.config import load_config
 from endomd_batch.config.models import LensEvidenceSettings
+from endomd_batch.data.framestore import Frame
 from endomd_batch.export.exr import read_alpha_exr, read_exr_channels, write_alpha_exr
 from endomd_batch.slam.lens import LensEvidence, fill_rims, patch_ncc, rigid_flow
 from endomd_batch.slam.mapper import MapView, StaticMapper
@@ -178,11 +180,11 @@ def test_state_dict_round_trip_continues_identically():
     s = _settings()
     a = LensEvidence(s, K, W, H)
     _run(a, 9, 0.5)
-    frames = {t: (_frame(t * 0.5, True), np.full((H, W), Z, np.float32), np.ones((H, W), bool))
-              for t in range(9)}
+    frames = {t: Frame(t, t, _frame(t * 0.5, True), np.full((H, W), Z, np.float32),
+                       np.ones((H, W), bool)) for t in range(9)}
     state = a.state_dict()
     b = LensEvidence(s, K, W, H)
-    b.load_state_dict(state, lambda p: frames[p])
+    b.load_state_dict(state, Restore(frames.__getitem__, None))
     ma, mb = _run(a, 8, 0.5, start=9), _run(b, 8, 0.5, start=9)
     np.testing.assert_array_equal(ma.lens, mb.lens)
     np.testing.assert_array_equal(a.last_scene, b.last_scene)

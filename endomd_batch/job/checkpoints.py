@@ -17,6 +17,7 @@ import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 
@@ -26,11 +27,16 @@ from endomd_batch.faults import fault_point
 from endomd_batch.fingerprints import checkpoint_config_hash
 from endomd_batch.outputs_contract import SequenceOutputs
 
-SCHEMA = 2  # 2: the SLAM loop state as slam/loop_state.py encodes it
+# 2: the SLAM loop state as slam/loop_state.py encodes it; 3: every component in the codecs of
+# checkpoint_codec.py (the Gaussian fields with their optimiser's own state_dict)
+SCHEMA = 3
 
 
 def result_config_hash(cfg: EndoMDConfig) -> str:
     return checkpoint_config_hash(cfg.model_dump(mode="json"))
+
+
+T = TypeVar("T")  # what a checkpoint is restored into (never a str: that is the reason it is not)
 
 
 @dataclass(frozen=True)
@@ -72,10 +78,12 @@ class CheckpointStore:
         return path
 
     def load_latest(self, report: Callable[[str], None],
-                    fits: Callable[[Loaded], str | None] | None = None) -> Loaded | None:
-        """The newest checkpoint that loads and matches these inputs; reports each one skipped.
-        `fits(loaded)`: why its state cannot be restored (e.g. it was written by a version of the
-        loop with other state fields), or None — such a checkpoint is skipped like the others."""
+                    try_restore: Callable[[Loaded], T | str]) -> tuple[Loaded, T] | None:
+        """The newest checkpoint that loads, matches these inputs and restores, with what
+        `try_restore(loaded)` made of it; reports each one skipped. `try_restore` returns the
+        restored value, or a string saying why this state cannot be restored (e.g. it was
+        written by a version of the loop with other state fields) — such a checkpoint is skipped
+        like the others."""
         for path in self.paths():
             try:
                 blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -103,12 +111,12 @@ class CheckpointStore:
                        "from it")
                 continue
             loaded = Loaded(int(header["n_processed"]), state, path)
-            why = None if fits is None else fits(loaded)
-            if why is not None:
-                report(f"{path}: checkpoint state does not fit this run ({why}); trying an "
+            restored = try_restore(loaded)
+            if isinstance(restored, str):
+                report(f"{path}: checkpoint state does not fit this run ({restored}); trying an "
                        "older one")
                 continue
-            return loaded
+            return loaded, restored
         return None
 
     def clear(self) -> None:

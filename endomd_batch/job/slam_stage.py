@@ -80,13 +80,13 @@ def _write_run_info(out_dir: Path, seconds: float, system: SlamSystem, n_frames:
     }, indent=1) + "\n")
 
 
-def _restored(fresh: SlamSystem, store: FrameStore, loaded: Loaded) -> SlamSystem | str:
-    """A new system like `fresh` holding `loaded`'s state, or why that state cannot be restored
-    (e.g. a loop-state field added or removed since it was written)."""
+def try_restore(fresh: SlamSystem, store: FrameStore, candidate: Loaded) -> SlamSystem | str:
+    """A new system like `fresh` holding `candidate`'s state, or why that state cannot be
+    restored (e.g. a loop-state field added or removed since it was written)."""
     system = SlamSystem(fresh.cfg, store.K, store.width, store.height, fresh.matcher,
                         device=fresh.device)
     try:
-        system.load_state_dict(loaded.state, store.frame)
+        system.load_state_dict(candidate.state, store.frame)
     except torch.cuda.OutOfMemoryError:
         raise  # the machine's trouble, not the checkpoint's: keep it for the next attempt
     except (KeyError, ValueError, TypeError, IndexError, AttributeError, RuntimeError) as exc:
@@ -102,24 +102,15 @@ def _resume(fresh: SlamSystem, store: FrameStore, ckpts: CheckpointStore, out_di
     or `fresh` with the checkpoints cleared; what was loaded; the transient writer (None when
     the run exports no masks). A candidate is restored before any file is moved, so a state
     this version cannot restore is skipped like a truncated checkpoint."""
-    restored: list[SlamSystem] = []
-
-    def fits(candidate: Loaded) -> str | None:
-        r = _restored(fresh, store, candidate)
-        if isinstance(r, str):
-            return r
-        restored.append(r)
-        return None
-
-    loaded = ckpts.load_latest(note, fits=fits) if resume else None
+    found = ckpts.load_latest(note, lambda c: try_restore(fresh, store, c)) if resume else None
+    loaded, system = found if found is not None else (None, fresh)
     writer = None
     if loaded is not None and cfg.decomposition.exports_masks:
         writer = open_transient(out_dir, store, loaded.n_processed, transient_intact)
         if writer is None:
             note(f"{loaded.path}: not resuming from it: the transient rows before it are "
                  "gone (merged into transient_renders.h5, which is missing or damaged)")
-            loaded = None
-    system = restored[-1] if loaded is not None else fresh
+            loaded, system = None, fresh
     if loaded is None:
         ckpts.clear()
     if cfg.decomposition.exports_masks:

@@ -34,13 +34,20 @@ All functions are pure except `LensEvidence`, the accumulator, whose whole state
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import torch
 
+from endomd_batch.checkpoint_codec import (
+    ARRAY,
+    Codec,
+    Restore,
+    decode_into,
+    encode,
+    to_array,
+    to_tensor,
+)
 from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.se3 import inv
 from endomd_batch.slam.lens_settings import LensEvidenceSettings
@@ -333,29 +340,30 @@ class LensEvidence:
         return LensMaps(m, filled, untrusted.astype(np.float32), confirmed)
 
     # -- checkpoints -----------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        t = lambda a: torch.from_numpy(np.array(a, copy=True))  # noqa: E731
+    def _state_codecs(self) -> dict[str, Codec]:
+        """The accumulator's checkpointed attributes, in decoding order: the history as frame
+        positions and poses (its frames are re-read and rebuilt), the maps as the pixels the last
+        frame confirmed (the rest follows from the log-odds restored before them)."""
         return {
-            "history": [(int(f.position), t(f.pose)) for f in self.history],
-            "lens_log_odds": t(self.lens_log_odds),
-            "fail_log_odds": t(self.fail_log_odds),
-            "last_scene": t(self.last_scene),
-            "confirmed": t(self.maps.scene_confirmed),
+            "history": Codec(lambda h: [(int(f.position), to_tensor(f.pose)) for f in h],
+                             self._decode_history),
+            "lens_log_odds": ARRAY,
+            "fail_log_odds": ARRAY,
+            "last_scene": ARRAY,
+            "maps": Codec(lambda m: to_tensor(m.scene_confirmed),
+                          lambda d, r, fresh: self._maps(to_array(d))),
         }
 
-    def load_state_dict(self, state: dict,
-                        frame_at: Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]
-                        ) -> None:
-        """`frame_at(position)` returns that frame's (rgb, depth, valid) from the same store."""
-        self.history.clear()
-        for pos, pose in state["history"]:
-            rgb, depth, valid = frame_at(int(pos))
-            self.history.append(self.frame(int(pos), rgb, depth, valid, _np(pose)))
-        self.lens_log_odds = _np(state["lens_log_odds"]).astype(np.float32)
-        self.fail_log_odds = _np(state["fail_log_odds"]).astype(np.float32)
-        self.last_scene = _np(state["last_scene"]).astype(np.int64)
-        self.maps = self._maps(_np(state["confirmed"]).astype(bool))
+    def _decode_history(self, d: list, r: Restore, fresh: deque[LensFrame]) -> deque[LensFrame]:
+        out: deque[LensFrame] = deque(maxlen=fresh.maxlen)
+        for pos, pose in d:
+            f = r.frame(int(pos))
+            out.append(self.frame(int(pos), f.rgb, f.depth, f.valid, to_array(pose)))
+        return out
 
+    def state_dict(self) -> dict:
+        return encode(self, self._state_codecs())
 
-def _np(x) -> np.ndarray:
-    return x.numpy().copy() if isinstance(x, torch.Tensor) else np.array(x, copy=True)
+    def load_state_dict(self, state: dict, restore: Restore) -> None:
+        """`restore` re-reads the history's frames from the same store."""
+        decode_into(self, state, self._state_codecs(), restore)

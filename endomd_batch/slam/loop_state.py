@@ -1,8 +1,8 @@
 """The loop's mutable state in one dataclass, its checkpoint form, the `Outcome` of one frame
 that the loop commits to it, and the transition table `next_mode` that the commit follows.
 
-Every field of `LoopState` names the codec that writes it as tensors and plain values (no pickle
-on load: torch.load(weights_only=True)) and reads it back; `encode_state` and `decode_state`
+Every field of `LoopState` names the codec that writes it as tensors and plain values and reads
+it back (the convention of endomd_batch/checkpoint_codec.py); `encode_state` and `decode_state`
 walk the fields, so a field added to the state travels through checkpoints or — without a
 codec — fails at the first save instead of silently escaping resume. Frame images are not
 stored: they are re-read from the frame store by position (`Restore.frame`).
@@ -10,17 +10,30 @@ stored: they are re-read from the frame store by position (`Restore.frame`).
 
 from __future__ import annotations
 
-import dataclasses
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
 import numpy as np
-import torch
 
-from endomd_batch.data.framestore import Frame
+from endomd_batch.checkpoint_codec import (
+    ARRAY,
+    ARRAY_DEQUE,
+    ARRAYS,
+    BOOLS,
+    INTS,
+    OPTIONAL_INT,
+    Codec,
+    Restore,
+    decode_into,
+    encode,
+    field_codecs,
+    optional,
+    state_field,
+    to_array,
+    to_tensor,
+)
 from endomd_batch.matching.base import MatchImage
 from endomd_batch.slam.frame_log import FrameLog, FramePath, log_from_state, log_state
 from endomd_batch.slam.mapper import MapView
@@ -93,51 +106,15 @@ def next_mode(mode: Mode, outcome: Outcome) -> Transition:
     return t
 
 
-class Restore:
-    """What decoding needs beyond the checkpoint: the frames by position (each read once) and
-    the device the mapping views go to."""
-
-    def __init__(self, frame_at: Callable[[int], Frame], device: torch.device):
-        self._frame_at = frame_at
-        self._cache: dict[int, Frame] = {}
-        self.device = device
-
-    def frame(self, position: int) -> Frame:
-        if position not in self._cache:
-            self._cache[position] = self._frame_at(position)
-        return self._cache[position]
-
-
-@dataclass(frozen=True)
-class Codec:
-    """One value type's checkpoint form. `decode(data, restore, fresh)`: `fresh` is the field's
-    value in a newly built state (it carries what the configuration fixes: deque lengths, the
-    bank's size)."""
-
-    encode: Callable[[Any], Any]
-    decode: Callable[[Any, Restore, Any], Any]
-
-
-def _tensor(a: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.array(a, copy=True))
-
-
-def _array(t: torch.Tensor) -> np.ndarray:
-    return t.numpy().copy()
-
-
-def _optional(c: Codec) -> Codec:
-    return Codec(lambda v: None if v is None else c.encode(v),
-                 lambda d, r, fresh: None if d is None else c.decode(d, r, fresh))
-
-
 def _keyframe_encode(k: Keyframe) -> dict:
-    return {"position": int(k.position), "pose": _tensor(k.pose), "descriptor": _tensor(k.descriptor)}
+    return {"position": int(k.position), "pose": to_tensor(k.pose),
+            "descriptor": to_tensor(k.descriptor)}
 
 
 def _keyframe_decode(d: dict, r: Restore, fresh: Any = None) -> Keyframe:
     f = r.frame(int(d["position"]))
-    return Keyframe(f.position, _array(d["pose"]), f.rgb, f.depth, f.valid, _array(d["descriptor"]))
+    return Keyframe(f.position, to_array(d["pose"]), f.rgb, f.depth, f.valid,
+                    to_array(d["descriptor"]))
 
 
 def _bank_decode(d: dict, r: Restore, fresh: KeyframeBank) -> KeyframeBank:
@@ -171,31 +148,16 @@ def _window_decode(d: list, r: Restore, fresh: deque[MapView]) -> deque[MapView]
     return out
 
 
-OPTIONAL_INT = Codec(lambda v: None if v is None else int(v), lambda d, r, fresh: d)
-INTS = Codec(lambda xs: [int(x) for x in xs], lambda d, r, fresh: list(d))
-BOOLS = Codec(lambda xs: [bool(x) for x in xs], lambda d, r, fresh: list(d))
 MODE = Codec(lambda m: m.value, lambda d, r, fresh: Mode(d))
-ARRAY = Codec(_tensor, lambda d, r, fresh: _array(d))
-ARRAYS = Codec(lambda xs: [_tensor(x) for x in xs], lambda d, r, fresh: [_array(x) for x in d])
-ARRAY_DEQUE = Codec(lambda xs: [_tensor(x) for x in xs],
-                    lambda d, r, fresh: deque((_array(x) for x in d), maxlen=fresh.maxlen))
 KEYFRAME = Codec(_keyframe_encode, _keyframe_decode)
 BANK = Codec(lambda b: {"keyframes": [_keyframe_encode(k) for k in b], "evicted": b.evicted},
              _bank_decode)
 LOGS = Codec(lambda logs: [log_state(lg) for lg in logs],
              lambda d, r, fresh: [log_from_state(x) for x in d])
-CHAIN = Codec(lambda ch: [(int(i), _tensor(p)) for i, p in ch],
-              lambda d, r, fresh: [(int(i), _array(p)) for i, p in d])
+CHAIN = Codec(lambda ch: [(int(i), to_tensor(p)) for i, p in ch],
+              lambda d, r, fresh: [(int(i), to_array(p)) for i, p in d])
 FRAME_VIEWS = Codec(lambda v: int(v[0].position), lambda d, r, fresh: _views_decode(d, r))
 WINDOW = Codec(_window_encode, _window_decode)
-
-
-def _state_field(codec: Codec, factory: Callable[[], Any] | None = None,
-                 default: Any = dataclasses.MISSING) -> Any:
-    meta = {"codec": codec}
-    if factory is not None:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
 
 
 @dataclass
@@ -203,23 +165,23 @@ class LoopState:
     """Everything of the loop that changes from frame to frame (the mapper, the lens evidence
     and the random generator keep their own state)."""
 
-    bank: KeyframeBank = _state_field(BANK)
-    recent_reliable: deque[np.ndarray] = _state_field(ARRAY_DEQUE)  # poses for the prior
-    window: deque[MapView] = _state_field(WINDOW)  # the mapping window's keyframe views
-    mode: Mode = _state_field(MODE, default=Mode.INIT)
-    ref: Keyframe | None = _state_field(_optional(KEYFRAME), default=None)  # reference keyframe
-    poses: list[np.ndarray] = _state_field(ARRAYS, list)  # camera-to-world per processed frame
-    reliable: list[bool] = _state_field(BOOLS, list)
-    logs: list[FrameLog] = _state_field(LOGS, list)
-    velocity: np.ndarray = _state_field(ARRAY, lambda: np.eye(4))  # mean motion per frame
-    lost_since: int | None = _state_field(OPTIONAL_INT, default=None)  # index of 1st lost frame
+    bank: KeyframeBank = state_field(BANK)
+    recent_reliable: deque[np.ndarray] = state_field(ARRAY_DEQUE)  # poses for the prior
+    window: deque[MapView] = state_field(WINDOW)  # the mapping window's keyframe views
+    mode: Mode = state_field(MODE, default=Mode.INIT)
+    ref: Keyframe | None = state_field(optional(KEYFRAME), default=None)  # reference keyframe
+    poses: list[np.ndarray] = state_field(ARRAYS, list)  # camera-to-world per processed frame
+    reliable: list[bool] = state_field(BOOLS, list)
+    logs: list[FrameLog] = state_field(LOGS, list)
+    velocity: np.ndarray = state_field(ARRAY, lambda: np.eye(4))  # mean motion per frame
+    lost_since: int | None = state_field(OPTIONAL_INT, default=None)  # index of 1st lost frame
     # (list index, pose relative to the chain's first frame) of mutually reliable frames
-    chain: list[tuple[int, np.ndarray]] = _state_field(CHAIN, list)
-    prev: tuple[MatchImage, DepthView] | None = _state_field(_optional(FRAME_VIEWS),
+    chain: list[tuple[int, np.ndarray]] = state_field(CHAIN, list)
+    prev: tuple[MatchImage, DepthView] | None = state_field(optional(FRAME_VIEWS),
                                                              default=None)  # previous frame
-    keyframe_positions: list[int] = _state_field(INTS, list)
+    keyframe_positions: list[int] = state_field(INTS, list)
     # α^t of the previous frame, rendered in its view (Eq. 1); None until the field exists
-    transient_alpha_prev: np.ndarray | None = _state_field(_optional(ARRAY), default=None)
+    transient_alpha_prev: np.ndarray | None = state_field(optional(ARRAY), default=None)
 
     @classmethod
     def fresh(cls, bank: KeyframeBank, prior_frames: int, window_keyframes: int) -> LoopState:
@@ -227,21 +189,10 @@ class LoopState:
                    window=deque(maxlen=max(window_keyframes, 1)))
 
 
-def _codec(f: dataclasses.Field) -> Codec:
-    codec = f.metadata.get("codec")
-    if codec is None:
-        raise TypeError(f"LoopState.{f.name} has no checkpoint codec")
-    return codec
-
-
 def encode_state(state: LoopState) -> dict:
-    return {f.name: _codec(f).encode(getattr(state, f.name)) for f in dataclasses.fields(state)}
+    return encode(state, field_codecs(state))
 
 
 def decode_state(data: dict, restore: Restore, fresh: LoopState) -> LoopState:
     """The state `data` encodes; `fresh`: a newly built state of the same configuration."""
-    names = [f.name for f in dataclasses.fields(fresh)]
-    if set(data) != set(names):
-        raise ValueError(f"checkpoint loop state has fields {sorted(data)}, not {sorted(names)}")
-    return LoopState(**{f.name: _codec(f).decode(data[f.name], restore, getattr(fresh, f.name))
-                        for f in dataclasses.fields(fresh)})
+    return decode_into(fresh, data, field_codecs(fresh), restore)

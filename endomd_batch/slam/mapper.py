@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import torch
 
+from endomd_batch.checkpoint_codec import BOOL, INT, TENSOR, Codec, Restore, decode_into, encode
 from endomd_batch.geometry.pinhole import MIN_Z_MM, project
 from endomd_batch.slam.mapping_loss import MapView, mapping_loss
 from endomd_batch.slam.settings import DecompositionSettings, MappingSettings
@@ -29,6 +30,7 @@ from endomd_batch.slam.transient import (
     TransientSet,
     carry_transient_set,
     init_transient_set,
+    transient_set_codec,
 )
 from endomd_batch.splat import (
     Camera,
@@ -39,7 +41,7 @@ from endomd_batch.splat import (
     RenderSettings,
     render,
 )
-from endomd_batch.splat.field import remove_gaussians
+from endomd_batch.splat.field import FIELD, remove_gaussians
 from endomd_batch.splat.render import (
     FieldRender,
     RenderResult,
@@ -115,40 +117,34 @@ class StaticMapper:
         return self.settings.decomposition.enabled
 
     # -- checkpoints ----------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        last = self.last_transient
+    def _state_codecs(self) -> dict[str, Codec]:
+        """The mapper's checkpointed attributes, in decoding order (`last_transient` refers to
+        one of `transients` when it is one)."""
+        ts_codec = transient_set_codec(self.settings.decomposition)
         return {
-            "field": self.field.state_dict(),
-            "transients": [ts.state_dict() for ts in self.transients.values()],
+            "field": FIELD,
+            "transients": Codec(
+                lambda sets: [ts_codec.encode(ts) for ts in sets.values()],
+                lambda d, r, fresh: {ts.position: ts for ts in (ts_codec.decode(x, r, None)
+                                                                for x in d)}),
             # the previous frame's set: usually one of `transients` (the same object, which
-            # window steps keep optimising), else kept on its own
-            "last_transient": None if last is None else (
-                last.position if self.transients.get(last.position) is last
-                else last.state_dict()),
-            "last_gated": self.last_gated,
-            "mapped_frames": self.mapped_frames,
-            "provenance": self.provenance.detach().cpu().clone(),
+            # window steps keep optimising; stored as its position), else kept on its own
+            "last_transient": Codec(
+                lambda last: None if last is None else (
+                    last.position if self.transients.get(last.position) is last
+                    else ts_codec.encode(last)),
+                lambda d, r, fresh: None if d is None else (
+                    self.transients[d] if isinstance(d, int) else ts_codec.decode(d, r, None))),
+            "last_gated": BOOL,
+            "mapped_frames": INT,
+            "provenance": TENSOR,
         }
 
+    def state_dict(self) -> dict:
+        return encode(self, self._state_codecs())
+
     def load_state_dict(self, state: dict) -> None:
-        d = self.settings.decomposition
-        self.field = GaussianField.from_state_dict(state["field"], self.settings.field, self.device)
-        self.transients = {}
-        for ts_state in state["transients"]:
-            ts = TransientSet.from_state_dict(ts_state, d, self.device)
-            self.transients[ts.position] = ts
-        last = state["last_transient"]
-        if last is None:
-            self.last_transient = None
-        elif isinstance(last, int):
-            self.last_transient = self.transients[last]
-        else:
-            self.last_transient = TransientSet.from_state_dict(last, d, self.device)
-        self.last_gated = bool(state["last_gated"])
-        self.mapped_frames = int(state["mapped_frames"])
-        prov = state.get("provenance")
-        self.provenance = (torch.full((len(self.field), 2), -1, dtype=torch.int64)
-                           if prov is None else prov).to(self.device)
+        decode_into(self, state, self._state_codecs(), Restore(None, self.device))
 
     def render(self, world_to_camera: torch.Tensor):
         with torch.no_grad():

@@ -312,9 +312,7 @@ class SlamSystem:
         self.state = decode_state(state["loop"], restore, self._fresh_state())
         self.mapper.load_state_dict(state["mapper"])
         if self.lens is not None:
-            frame = restore.frame
-            self.lens.load_state_dict(state["lens"], lambda p: (frame(p).rgb, frame(p).depth,
-                                                                frame(p).valid))
+            self.lens.load_state_dict(state["lens"], restore)
         self.rng.bit_generator.state = state["rng"]
 
     def result(self) -> SlamResult:

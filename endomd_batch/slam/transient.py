@@ -25,12 +25,22 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from endomd_batch.checkpoint_codec import (
+    INT,
+    TENSOR,
+    Codec,
+    Restore,
+    decode_into,
+    encode,
+    field_codecs,
+    state_field,
+)
 from endomd_batch.errors import InputError
 from endomd_batch.geometry.se3 import quat_wxyz_from_matrix
 from endomd_batch.slam.settings import DecompositionSettings
 from endomd_batch.splat import Camera, GaussianField
 from endomd_batch.splat.densify import pixel_gaussians
-from endomd_batch.splat.field import reset_gaussians
+from endomd_batch.splat.field import FIELD, reset_gaussians
 from endomd_batch.splat.render import FieldRender, render_field
 from endomd_batch.splat.settings import RenderSettings
 
@@ -39,27 +49,30 @@ from endomd_batch.splat.settings import RenderSettings
 class TransientSet:
     """The transient Gaussians of one frame and how far they have been optimised."""
 
-    position: int  # frame-store position of the frame the set belongs to
-    field: GaussianField
-    world_to_camera: torch.Tensor  # (4, 4): the only view the set is rendered in
-    steps: int = 0  # optimisation steps taken (the recycling schedule counts these)
+    position: int = state_field(INT)  # frame-store position of the frame the set belongs to
+    field: GaussianField = state_field(FIELD)
+    world_to_camera: torch.Tensor = state_field(TENSOR)  # (4, 4): the only view it is rendered in
+    steps: int = state_field(INT, default=0)  # optimisation steps taken (recycling counts these)
 
     def render(self, camera: Camera, settings: RenderSettings) -> FieldRender:
         return render_field(self.field, camera, self.world_to_camera, settings)
 
     def state_dict(self) -> dict:
-        return {"position": self.position, "field": self.field.state_dict(),
-                "world_to_camera": self.world_to_camera.detach().clone(),
-                "steps": self.steps}
+        return encode(self, field_codecs(self))
 
     @classmethod
     def from_state_dict(cls, state: dict, settings: DecompositionSettings,
                         device: torch.device | str | None = None) -> TransientSet:
-        w2c = state["world_to_camera"]
-        return cls(position=int(state["position"]),
-                   field=GaussianField.from_state_dict(state["field"], settings.field, device),
-                   world_to_camera=(w2c if device is None else w2c.to(device)).clone(),
-                   steps=int(state["steps"]))
+        # decoded into a placeholder that carries the field's settings
+        fresh = cls(-1, GaussianField.empty(settings.field), torch.eye(4))
+        restore = Restore(None, None if device is None else torch.device(device))
+        return decode_into(fresh, state, field_codecs(cls), restore)
+
+
+def transient_set_codec(settings: DecompositionSettings) -> Codec:
+    """A transient set as one value of a larger state."""
+    return Codec(lambda ts: ts.state_dict(),
+                 lambda d, r, fresh: TransientSet.from_state_dict(d, settings, r.device))
 
 
 def sample_pixels(valid: torch.Tensor, n: int, rng: np.random.Generator,

@@ -22,6 +22,15 @@ from dataclasses import dataclass
 
 import torch
 
+from endomd_batch.checkpoint_codec import (
+    BOOL,
+    OPTIMIZER,
+    TENSORS,
+    Codec,
+    Restore,
+    check_names,
+    encode,
+)
 from endomd_batch.errors import InputError
 from endomd_batch.splat.settings import FieldSettings
 
@@ -171,18 +180,9 @@ class GaussianField:
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Everything needed to continue bit-for-bit: parameters, Adam moments and step counts."""
-        opt = {}
-        for name, p in self.params.items():
-            st = self.optimizer.state.get(p)
-            if st:
-                opt[name] = {k: (v.detach().clone() if torch.is_tensor(v) else v)
-                             for k, v in st.items()}
-        return {
-            "isotropic": self.isotropic,
-            "params": {k: v.detach().clone() for k, v in self.params.items()},
-            "optimizer": opt,
-        }
+        """Everything needed to continue bit-for-bit: the parameters and the optimiser's own
+        state_dict (moments, step counts), in the codecs of endomd_batch/checkpoint_codec.py."""
+        return encode(self, _FIELD_STATE)
 
     @classmethod
     def from_state_dict(cls, state: Mapping, settings: FieldSettings | None = None,
@@ -191,19 +191,24 @@ class GaussianField:
         (default: where the state's tensors are). Adam's step counters stay where they are
         (torch keeps them on the CPU unless the optimiser is capturable)."""
         settings = settings if settings is not None else FieldSettings()
+        check_names(state, _FIELD_STATE, "Gaussian field")
         if bool(state["isotropic"]) != settings.isotropic:
             raise InputError(
                 f"checkpointed field isotropic={state['isotropic']} does not match the settings "
                 f"(isotropic={settings.isotropic})"
             )
-        move = (lambda t: t) if device is None else (lambda t: t.to(device))  # noqa: E731
-        field = cls({k: move(v) for k, v in state["params"].items()}, settings)
-        for name, st in state["optimizer"].items():
-            p = field.params[name]
-            field.optimizer.state[p] = {
-                k: (v.clone() if k == "step" else move(v).clone()) if torch.is_tensor(v) else v
-                for k, v in st.items()}
+        restore = Restore(None, None if device is None else torch.device(device))
+        field = cls(TENSORS.decode(state["params"], restore, None), settings)
+        OPTIMIZER.decode(state["optimizer"], restore, field.optimizer)
         return field
+
+
+# the parameters are the constructor's (which builds the optimiser the moments are loaded into)
+_FIELD_STATE = {"isotropic": BOOL, "params": TENSORS, "optimizer": OPTIMIZER}
+
+# a field as one value of a larger state; decoded with the settings of the fresh one
+FIELD = Codec(lambda f: f.state_dict(),
+              lambda d, r, fresh: GaussianField.from_state_dict(d, fresh.settings, r.device))
 
 
 def _empty_params(isotropic: bool, device, dtype, normals: bool = False) -> dict[str, torch.Tensor]:
