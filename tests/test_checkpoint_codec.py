@@ -49,11 +49,20 @@ def test_the_field_restores_its_optimizers_own_state():
         for key, v in a["state"][k].items():
             assert torch.equal(v, b["state"][k][key]), (k, key)
     # a copy, not a view: stepping the restored field leaves the original's moments alone
-    before = f.moments("means")["exp_avg"].clone()
+    before = f.optimizer.state[f.means]["exp_avg"].clone()
     g.zero_grad()
     g.means.sum().backward()
     g.step()
-    assert torch.equal(f.moments("means")["exp_avg"], before)
+    assert torch.equal(f.optimizer.state[f.means]["exp_avg"], before)
+
+
+def test_the_fields_buffers_travel_with_it():
+    f = _trained_field()
+    f.add_buffer("source", -1, (2,))
+    f.buffers["source"][2] = torch.tensor([5, 7])
+    g = GaussianField.from_state_dict(_saved_and_loaded(f.state_dict()), f.settings)
+    assert torch.equal(g.buffers["source"], f.buffers["source"])
+    assert g.buffer_fill == {"source": -1}
 
 
 def test_a_field_state_with_other_fields_is_refused():
@@ -69,9 +78,10 @@ def test_a_mapper_state_without_an_attribute_is_refused():
     mapper = StaticMapper(cfg, cam, CPU, np.random.default_rng(0))
     state = _saved_and_loaded(mapper.state_dict())
     assert set(state) == {"field", "transients", "last_transient", "last_gated",
-                          "mapped_frames", "provenance"}
-    del state["provenance"]
-    with pytest.raises(ValueError, match="provenance"):
+                          "mapped_frames"}
+    assert set(state["field"]["buffers"]) == {"provenance"}  # rides with the field
+    del state["mapped_frames"]
+    with pytest.raises(ValueError, match="mapped_frames"):
         StaticMapper(cfg, cam, CPU, np.random.default_rng(0)).load_state_dict(state)
 
 

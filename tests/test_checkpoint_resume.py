@@ -189,7 +189,7 @@ def test_a_cpu_loaded_field_state_continues_on_cuda():
     (f.means.sum() + f.colors.sum()).backward()
     f.step()
     g = GaussianField.from_state_dict(f.state_dict(), f.settings, torch.device("cuda"))
-    assert g.means.is_cuda and g.moments("means")["exp_avg"].is_cuda
+    assert g.means.is_cuda and g.optimizer.state[g.means]["exp_avg"].is_cuda
     g.zero_grad()
     (g.means.sum() + g.colors.sum()).backward()
     g.step()

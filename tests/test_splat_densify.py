@@ -14,7 +14,8 @@ from endomd_batch.splat import (
     PruneSettings,
     render,
 )
-from endomd_batch.splat.densify import densify_from_frame, densify_mask, prune, prune_mask
+from endomd_batch.splat.densify import densify_from_frame, densify_mask, prune_mask
+from endomd_batch.splat.field import remove_gaussians
 
 F64 = torch.float64
 
@@ -122,8 +123,9 @@ def test_prune_low_opacity_too_large_and_non_finite():
     )
     s = PruneSettings(min_opacity=0.005, max_scale_mm=10.0)
     assert prune_mask(field, s).tolist() == [False, True, True, True, True, False]
-    assert prune(field, s) == 4 and len(field) == 2
-    assert prune(field, s) == 0
+    remove_gaussians(field, prune_mask(field, s))
+    assert len(field) == 2 and not prune_mask(field, s).any()
+    assert float(field.logit_opacities.detach()[1]) == 1.0  # the kept rows, in order
 
 
 def test_static_strategy_densifies_before_a_frame_and_prunes_on_its_schedule():

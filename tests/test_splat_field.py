@@ -5,14 +5,7 @@ import torch
 
 from endomd_batch.errors import InputError
 from endomd_batch.splat import FieldSettings, GaussianField
-from endomd_batch.splat.field import (
-    add_gaussians,
-    duplicate_gaussians,
-    keep_gaussians,
-    remove_gaussians,
-    reset_gaussians,
-    reset_opacities,
-)
+from endomd_batch.splat.field import add_gaussians, remove_gaussians, reset_gaussians
 
 F64 = torch.float64
 
@@ -108,7 +101,7 @@ def test_a_step_after_removal_equals_a_step_on_the_kept_rows():
         ref.optimizer.state[ref.params[name]] = {
             "step": st["step"].clone(), "exp_avg": st["exp_avg"][keep].clone(),
             "exp_avg_sq": st["exp_avg_sq"][keep].clone()}
-    keep_gaussians(field, keep)
+    remove_gaussians(field, ~keep)
     sub_target = {k: v[keep] for k, v in target.items()}
     _steps(field, sub_target, 1)
     _steps(ref, sub_target, 1)
@@ -117,13 +110,11 @@ def test_a_step_after_removal_equals_a_step_on_the_kept_rows():
 
 
 @pytest.mark.parametrize("isotropic", [True, False])
-def test_add_and_duplicate_start_new_rows_with_zero_moments(isotropic):
+def test_add_starts_new_rows_with_zero_moments(isotropic):
     s, field, target = _trained(6, isotropic, 20, 3, 2)
     old = {n: field.optimizer.state[p]["exp_avg_sq"].clone() for n, p in field.params.items()}
     add_gaussians(field, _params(3, isotropic, seed=4))
-    duplicate_gaussians(field, torch.tensor([False, True, False, False, True, False] + [False] * 3))
-    assert len(field) == 11
-    torch.testing.assert_close(field.means[9].detach(), field.means[1].detach())
+    assert len(field) == 9
     for name, p in field.params.items():
         m = field.optimizer.state[p]["exp_avg_sq"]
         torch.testing.assert_close(m[:6], old[name])
@@ -131,7 +122,7 @@ def test_add_and_duplicate_start_new_rows_with_zero_moments(isotropic):
     _assert_same_step(field, s, target)
 
 
-def test_reset_rows_and_opacities_zero_their_moments():
+def test_reset_rows_zero_their_moments():
     s = FieldSettings()
     field = GaussianField(_params(5, True), s)
     target = _params(5, True, seed=5)
@@ -143,11 +134,6 @@ def test_reset_rows_and_opacities_zero_their_moments():
     assert bool((st["exp_avg"][[1, 3]] == 0).all()) and bool((st["exp_avg"][[0, 2, 4]] != 0).all())
     untouched = field.optimizer.state[field.params["log_scales"]]["exp_avg"]
     assert bool((untouched != 0).all())
-    with torch.no_grad():
-        field.params["logit_opacities"].copy_(torch.tensor([-3.0, 0.0, 2.0, 5.0, -1.0], dtype=F64))
-    reset_opacities(field, 0.1)
-    assert float(field.opacities().detach().max()) == pytest.approx(0.1)
-    assert float(field.logit_opacities.detach()[0]) == -3.0
     _assert_same_step(field, s, target)
 
 
@@ -182,3 +168,43 @@ def test_empty_field_and_learning_rates_from_settings():
     assert lrs["means"] == 0.5 and lrs["colors"] == 0.25
     add_gaussians(field, _params(4, True))
     assert len(field) == 4 and field.scales().shape == (4, 3)
+
+
+def test_buffers_follow_every_edit():
+    """A per-Gaussian buffer keeps its rows aligned through add, remove and reset; added or
+    recycled rows without a value take its fill."""
+    s, field, target = _trained(5, True, 5, 2, 1)
+    field.add_buffer("source", -1, (2,))
+    field.buffers["source"][:] = torch.arange(10).reshape(5, 2)
+    add_gaussians(field, _params(2, True, seed=3))
+    add_gaussians(field, {**_params(1, True, seed=4), "source": torch.tensor([[40, 41]])})
+    assert field.buffers["source"][5:].tolist() == [[-1, -1], [-1, -1], [40, 41]]
+    remove_gaussians(field, torch.tensor([True, False, True, False, False, True, False, False]))
+    assert field.buffers["source"].tolist() == [[2, 3], [6, 7], [8, 9], [-1, -1], [40, 41]]
+    reset_gaussians(field, torch.tensor([0, 4]), {"colors": torch.zeros(2, 3, dtype=F64)})
+    assert field.buffers["source"].tolist() == [[-1, -1], [6, 7], [8, 9], [-1, -1], [-1, -1]]
+    reset_gaussians(field, torch.tensor([1]), {"source": torch.tensor([[9, 9]])})
+    assert field.buffers["source"][1].tolist() == [9, 9] and len(field) == 5
+    with pytest.raises(InputError, match="source"):
+        field.add_buffer("source", 0)
+
+
+def test_every_per_element_optimizer_state_follows_an_edit():
+    """No moment is named in the edits: AMSGrad's running maximum is sliced like the moments,
+    and the step count is left alone."""
+    s, field, target = _trained(6, True, 6, 4, 0)
+    for group in field.optimizer.param_groups:
+        group["amsgrad"] = True
+    _steps(field, target, 2)
+    st = field.optimizer.state[field.colors]
+    before = {k: v.clone() for k, v in st.items()}
+    assert set(before) == {"step", "exp_avg", "exp_avg_sq", "max_exp_avg_sq"}
+    keep = torch.tensor([True, False, True, True, False, True])
+    remove_gaussians(field, ~keep)
+    st = field.optimizer.state[field.colors]
+    for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
+        assert torch.equal(st[key], before[key][keep]), key
+    assert torch.equal(st["step"], before["step"])
+    add_gaussians(field, _params(2, True, seed=5))
+    st = field.optimizer.state[field.colors]
+    assert st["max_exp_avg_sq"].shape == (6, 3) and not st["max_exp_avg_sq"][4:].any()

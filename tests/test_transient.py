@@ -161,7 +161,8 @@ def test_recycling_keeps_the_count_and_the_optimizer_state_aligned(camera, one_t
         ts.field.params["logit_opacities"][dead] = -30.0
     a = activity(ts, camera, cfg.render)
     assert bool((a[dead] < d.activity_min_px).all())
-    before = {k: ts.field.moments(k)["exp_avg"].clone() for k in ts.field.params}
+    state = ts.field.optimizer.state
+    before = {k: state[p]["exp_avg"].clone() for k, p in ts.field.params.items()}
     residual = torch.zeros(H, W)
     residual[40:50, 50:60] = 1.0  # re-sampled slots must land here
     n = recycle(ts, camera, v.rgb, v.depth, v.valid, residual, d, cfg.render, rng)
@@ -169,7 +170,7 @@ def test_recycling_keeps_the_count_and_the_optimizer_state_aligned(camera, one_t
     assert n == int(inactive.sum()) > 0
     assert len(ts.field) == d.transient_per_frame
     for k, p in ts.field.params.items():
-        mom = ts.field.moments(k)
+        mom = state[p]
         assert mom["exp_avg"].shape == p.shape and mom["exp_avg_sq"].shape == p.shape
         assert bool((mom["exp_avg"][inactive] == 0).all())  # recycled rows start afresh
         assert torch.equal(mom["exp_avg"][~inactive], before[k][~inactive])

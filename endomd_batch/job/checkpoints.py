@@ -28,7 +28,8 @@ from endomd_batch.fingerprints import checkpoint_config_hash
 from endomd_batch.outputs_contract import SequenceOutputs
 
 # 2: the SLAM loop state as slam/loop_state.py encodes it; 3: every component in the codecs of
-# checkpoint_codec.py (the Gaussian fields with their optimiser's own state_dict)
+# checkpoint_codec.py (the Gaussian fields with their optimiser's own state_dict and their
+# per-Gaussian buffers: the static map's provenance)
 SCHEMA = 3
 
 

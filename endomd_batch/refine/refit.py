@@ -24,7 +24,7 @@ from endomd_batch.config.models import EndoMDConfig
 from endomd_batch.data.framestore import Frame
 from endomd_batch.refine.pose import downsampled, refine_pose
 from endomd_batch.refine.support import SupportCounts, add_frame_votes
-from endomd_batch.slam.mapper import MapperSettings, StaticMapper
+from endomd_batch.slam.mapper import MapperSettings, StaticMapper, with_provenance
 from endomd_batch.slam.mapping_loss import MapView
 from endomd_batch.splat import Camera, GaussianField
 from endomd_batch.splat.field import LR_KEYS, Gaussians, remove_gaussians
@@ -91,8 +91,7 @@ class Refit:
         self.device = device
         self.rng = np.random.default_rng(cfg.seed)
         self.mapper = StaticMapper(refit_mapper_settings(cfg), camera, device, self.rng)
-        self.mapper.field = field
-        self.mapper.provenance = torch.full((len(field), 2), -1, dtype=torch.int64, device=device)
+        self.mapper.field = with_provenance(field)  # the online map's Gaussians: from no frame
         self.n_online = len(field)  # Gaussians of the online map
         self.poses = np.array(poses, np.float64)  # camera-to-world per store position
         self.reliable = list(reliable)
@@ -133,7 +132,6 @@ class Refit:
         n = int(drop.sum())
         if n:
             remove_gaussians(field, drop)
-            self.mapper.provenance = self.mapper.provenance[~drop]
         self.stats.pruned_unsupported = n
         return n
 
@@ -187,9 +185,7 @@ class Refit:
     def load_state_dict(self, state: dict) -> None:
         field = GaussianField.from_state_dict(state["field"], refit_field_settings(self.cfg),
                                               self.device)
-        self.mapper.field = field
-        self.mapper.provenance = torch.full((len(field), 2), -1, dtype=torch.int64,
-                                            device=self.device)
+        self.mapper.field = field  # its provenance travels with it
         self.poses = state["poses"].numpy().astype(np.float64).copy()
         self.next = int(state["next"])
         self.mapper.mapped_frames = int(state["mapped_frames"])

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import torch
 
-from endomd_batch.checkpoint_codec import BOOL, INT, TENSOR, Codec, Restore, decode_into, encode
+from endomd_batch.checkpoint_codec import BOOL, INT, Codec, Restore, decode_into, encode
 from endomd_batch.geometry.pinhole import MIN_Z_MM, project
 from endomd_batch.slam.mapping_loss import MapView, mapping_loss
 from endomd_batch.slam.settings import DecompositionSettings, MappingSettings
@@ -88,6 +88,18 @@ class MapStats:
     recycled: int = 0  # transient slots recycled while mapping this frame
 
 
+PROVENANCE = "provenance"
+
+
+def with_provenance(field: GaussianField) -> GaussianField:
+    """Give `field` its provenance buffer: per static Gaussian the frame-store position and
+    pixel (v·W + u) it was densified from (-1: not densified from a frame), so evidence that
+    arrives later can remove what came from an artefact. The rows follow every edit of the
+    field (splat/field.py)."""
+    field.add_buffer(PROVENANCE, -1, (2,), torch.int64)
+    return field
+
+
 class StaticMapper:
     """The static field and the transient sets of the frames being mapped."""
 
@@ -108,13 +120,16 @@ class StaticMapper:
         self.last_transient: TransientSet | None = None  # the previous processed frame's set
         self.last_gated = True  # whether that frame was mapped (gate open) or fitted alone
         self.mapped_frames = 0
-        # per static Gaussian: the frame-store position and pixel (v·W + u) it was densified
-        # from, so evidence that arrives later can remove what came from an artefact
-        self.provenance = torch.zeros((0, 2), dtype=torch.int64, device=device)
+        with_provenance(self.field)
 
     @property
     def decomposition(self) -> bool:
         return self.settings.decomposition.enabled
+
+    @property
+    def provenance(self) -> torch.Tensor:
+        """(N, 2) per static Gaussian: see `with_provenance`."""
+        return self.field.buffers[PROVENANCE]
 
     # -- checkpoints ----------------------------------------------------------------------------
     def _state_codecs(self) -> dict[str, Codec]:
@@ -137,7 +152,6 @@ class StaticMapper:
                     self.transients[d] if isinstance(d, int) else ts_codec.decode(d, r, None))),
             "last_gated": BOOL,
             "mapped_frames": INT,
-            "provenance": TENSOR,
         }
 
     def state_dict(self) -> dict:
@@ -273,11 +287,10 @@ class StaticMapper:
                                                   view.valid, pred_rgb, self.rng)
 
     def _remove(self, mask: torch.Tensor | None) -> int:
-        """Remove the static Gaussians in `mask` (with their Adam moments and provenance)."""
+        """Remove the static Gaussians in `mask` (with all the field keeps per Gaussian)."""
         n = 0 if mask is None else int(mask.sum())
         if n:
             remove_gaussians(self.field, mask)
-            self.provenance = self.provenance[~mask.to(self.provenance.device)]
         return n
 
     def _record_provenance(self, n_before: int, view: MapView) -> None:
@@ -294,7 +307,7 @@ class StaticMapper:
         u = u.round().long().clamp(0, cam.width - 1)
         v = v.round().long().clamp(0, cam.height - 1)
         rows = torch.stack([torch.full_like(u, view.position), v * cam.width + u], 1)
-        self.provenance = torch.cat([self.provenance, rows.to(self.provenance.device)])
+        self.provenance[n_before:] = rows.to(self.provenance.device)
 
     def forget_lens_pixels(self, lens_mask: np.ndarray, last_scene: np.ndarray, position: int,
                            window: int) -> int:

@@ -3,8 +3,8 @@
 Densify (SplaTAM/EndoGSLAM style): back-project the valid-depth pixels where the current render
 does not explain the frame — static silhouette below `silhouette_max`, or rendered depth behind
 the observed depth by more than `depth_error_median_factor` x the median depth error — each into
-one Gaussian with scale = factor x stride x depth / focal. Prune: low opacity, too large, or
-non-finite.
+one Gaussian with scale = factor x stride x depth / focal. Prune: the mask of the Gaussians with
+low opacity, too large, or non-finite (the caller removes them: field.remove_gaussians).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import torch
 from endomd_batch.errors import InputError
 from endomd_batch.geometry.pinhole import backproject
 from endomd_batch.splat.camera import Camera
-from endomd_batch.splat.field import GaussianField, add_gaussians, remove_gaussians
+from endomd_batch.splat.field import GaussianField, add_gaussians
 from endomd_batch.splat.project import check_world_to_camera
 from endomd_batch.splat.settings import DensifySettings, PruneSettings
 
@@ -143,12 +143,3 @@ def prune_mask(field: GaussianField, settings: PruneSettings) -> torch.Tensor:
         low = field.opacities() < settings.min_opacity
         big = field.log_scales.max(dim=1).values > math.log(settings.max_scale_mm)
         return ~finite | low | big
-
-
-def prune(field: GaussianField, settings: PruneSettings) -> int:
-    """Remove what `prune_mask` selects (parameters and Adam moments); returns how many."""
-    mask = prune_mask(field, settings)
-    n = int(mask.sum())
-    if n:
-        remove_gaussians(field, mask)
-    return n

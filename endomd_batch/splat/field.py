@@ -10,9 +10,10 @@ Parameters (N Gaussians):
                            was created from (for Lambert shading); never optimised (lr 0, and the
                            renderer reads it detached); zero = unknown
 
-The operations at the bottom (add, remove, duplicate, reset) edit the parameter tensors and the
-optimiser's moment tensors in one place, so the two never fall out of step (the pattern of gsplat's
-strategy/ops.py).
+Beside them a field may keep buffers: per-Gaussian tensors that are not optimised (the static
+map's provenance). The operations at the bottom (add, remove, reset) edit every per-Gaussian
+tensor in one place — the parameters, every optimiser state tensor of a parameter's shape and
+the buffers — so none falls out of step (the pattern of gsplat's strategy/ops.py).
 """
 
 from __future__ import annotations
@@ -105,6 +106,10 @@ class GaussianField:
             betas=(s.adam_beta1, s.adam_beta2),
             eps=s.adam_eps,
         )
+        # per-Gaussian tensors that are not optimised, (N, ...) each, and the value of the rows
+        # of Gaussians added without one
+        self.buffers: dict[str, torch.Tensor] = {}
+        self.buffer_fill: dict[str, int | float] = {}
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
@@ -166,17 +171,22 @@ class GaussianField:
         return Gaussians(self.means, self.log_scales, self.logit_opacities, self.colors, self.quats,
                          self.normals)
 
+    def add_buffer(self, name: str, fill: int | float, row_shape: tuple[int, ...] = (),
+                   dtype: torch.dtype = torch.int64) -> None:
+        """Keep a per-Gaussian tensor (N, *row_shape) that is not optimised, every row `fill`
+        (also the rows of Gaussians added later without one)."""
+        if name in self.params or name in self.buffers:
+            raise InputError(f"the field already holds a per-Gaussian tensor {name!r}")
+        self.buffers[name] = torch.full((len(self), *row_shape), fill, dtype=dtype,
+                                        device=self.device)
+        self.buffer_fill[name] = fill
+
     # -- optimisation -------------------------------------------------------------------------
     def zero_grad(self) -> None:
         self.optimizer.zero_grad(set_to_none=True)
 
     def step(self) -> None:
         self.optimizer.step()
-
-    def moments(self, name: str) -> dict[str, torch.Tensor] | None:
-        """Adam state of one parameter tensor (None before the first step)."""
-        st = self.optimizer.state.get(self.params[name])
-        return None if not st else st
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -200,11 +210,15 @@ class GaussianField:
         restore = Restore(None, None if device is None else torch.device(device))
         field = cls(TENSORS.decode(state["params"], restore, None), settings)
         OPTIMIZER.decode(state["optimizer"], restore, field.optimizer)
+        field.buffers = TENSORS.decode(state["buffers"], restore, None)
+        field.buffer_fill = dict(state["buffer_fill"])
         return field
 
 
 # the parameters are the constructor's (which builds the optimiser the moments are loaded into)
-_FIELD_STATE = {"isotropic": BOOL, "params": TENSORS, "optimizer": OPTIMIZER}
+_FIELD_STATE = {"isotropic": BOOL, "params": TENSORS, "optimizer": OPTIMIZER,
+                "buffers": TENSORS,
+                "buffer_fill": Codec(dict, lambda d, r, fresh: dict(d))}
 
 # a field as one value of a larger state; decoded with the settings of the fresh one
 FIELD = Codec(lambda f: f.state_dict(),
@@ -223,87 +237,81 @@ def _empty_params(isotropic: bool, device, dtype, normals: bool = False) -> dict
 
 
 # ---------------------------------------------------------------------------------------------
-# Operations: each edits the parameters and the Adam moments together.
+# Operations: each edits every per-Gaussian tensor together.
 # ---------------------------------------------------------------------------------------------
 
-_MOMENT_KEYS = ("exp_avg", "exp_avg_sq")
-
-
 def _edit(field: GaussianField,
-          param_fn: Callable[[str, torch.Tensor], torch.Tensor],
-          moment_fn: Callable[[str, torch.Tensor], torch.Tensor],
+          rows: Callable[[str, torch.Tensor], torch.Tensor],
+          state_rows: Callable[[torch.Tensor], torch.Tensor],
           names: tuple[str, ...] | None = None) -> None:
-    """Replace each parameter p by param_fn(name, p) and each of its moments m by moment_fn(name, m)."""
+    """Replace each parameter of `names` (default: all) and each buffer t by rows(name, t), and
+    each tensor of a replaced parameter's optimiser state that has the parameter's shape (Adam's
+    moments, whatever the optimiser keeps per element; not a step count) m by state_rows(m)."""
     names = tuple(field.params) if names is None else names
     for group in field.optimizer.param_groups:
         name = group["name"]
         if name not in names:
             continue
         old = group["params"][0]
-        new = torch.nn.Parameter(param_fn(name, old.detach()), requires_grad=old.requires_grad)
+        new = torch.nn.Parameter(rows(name, old.detach()), requires_grad=old.requires_grad)
         state = field.optimizer.state.pop(old, None)
         if state:
-            for key in _MOMENT_KEYS:
-                if key in state:
-                    state[key] = moment_fn(name, state[key])
+            for key, value in state.items():
+                if torch.is_tensor(value) and value.shape == old.shape:
+                    state[key] = state_rows(value)
             field.optimizer.state[new] = state
         group["params"][0] = new
         field.params[name] = new
+    for name, buf in field.buffers.items():
+        field.buffers[name] = rows(name, buf)
 
 
 def add_gaussians(field: GaussianField, new: Mapping[str, torch.Tensor]) -> None:
-    """Append Gaussians; their Adam moments start at zero. `new` must hold the field's parameters
-    (normals exactly when the field stores them)."""
+    """Append Gaussians; their optimiser state starts at zero. `new` must hold the field's
+    parameters (normals exactly when the field stores them) and may hold rows of its buffers
+    (the others get their fill value)."""
     new = {k: v for k, v in new.items() if v is not None}
-    if set(new) != set(field.params):
-        raise InputError(f"new Gaussians have {sorted(new)}, the field has {sorted(field.params)}")
-    n_new = _check_shapes(new, field.isotropic)
+    params = {k: v for k, v in new.items() if k not in field.buffers}
+    if set(params) != set(field.params):
+        raise InputError(f"new Gaussians have {sorted(params)}, the field has "
+                         f"{sorted(field.params)}")
+    n_new = _check_shapes(params, field.isotropic)
     if n_new == 0:
         return
+    for name, buf in field.buffers.items():
+        want = (n_new, *buf.shape[1:])
+        if name not in new:
+            new[name] = buf.new_full(want, field.buffer_fill[name])
+        elif tuple(new[name].shape) != want:
+            raise InputError(f"new rows of {name!r} have shape {tuple(new[name].shape)}, "
+                             f"expected {want}")
 
-    def param_fn(name, p):
-        return torch.cat([p, new[name].to(device=p.device, dtype=p.dtype)])
+    def rows(name, t):
+        return torch.cat([t, new[name].to(device=t.device, dtype=t.dtype)])
 
-    def moment_fn(name, m):
+    def state_rows(m):
         return torch.cat([m, m.new_zeros((n_new, *m.shape[1:]))])
 
-    _edit(field, param_fn, moment_fn)
+    _edit(field, rows, state_rows)
 
 
 def remove_gaussians(field: GaussianField, mask: torch.Tensor) -> None:
-    """Remove the Gaussians where `mask` (N,) is True, with their moments."""
+    """Remove the Gaussians where `mask` (N,) is True, with all they hold."""
     mask = _as_mask(field, mask)
     if not bool(mask.any()):
         return
     keep = ~mask
-    _edit(field, lambda _n, p: p[keep], lambda _n, m: m[keep])
-
-
-def keep_gaussians(field: GaussianField, mask: torch.Tensor) -> None:
-    """Keep only the Gaussians where `mask` (N,) is True."""
-    remove_gaussians(field, ~_as_mask(field, mask))
-
-
-def duplicate_gaussians(field: GaussianField, mask: torch.Tensor) -> None:
-    """Append copies of the Gaussians where `mask` is True; the copies' moments start at zero."""
-    mask = _as_mask(field, mask)
-    sel = mask.nonzero().squeeze(1)
-    if sel.numel() == 0:
-        return
-    _edit(field,
-          lambda _n, p: torch.cat([p, p[sel]]),
-          lambda _n, m: torch.cat([m, m.new_zeros((sel.numel(), *m.shape[1:]))]))
+    _edit(field, lambda _n, t: t[keep.to(t.device)], lambda m: m[keep])
 
 
 def reset_gaussians(field: GaussianField, index: torch.Tensor,
                     values: Mapping[str, torch.Tensor]) -> None:
-    """Overwrite the rows `index` of the named parameters; those rows' moments become zero.
-
-    `values` may hold a subset of the parameters (e.g. only `logit_opacities`); used to recycle
-    Gaussian slots in place (transient maintenance, Eq. 10).
+    """Overwrite the rows `index` of the named parameters (their optimiser state becomes zero);
+    the buffers' rows take `values` where named, else their fill value (a recycled slot is a
+    new Gaussian). Used to recycle Gaussian slots in place (transient maintenance, Eq. 10).
     """
     index = torch.as_tensor(index, device=field.device, dtype=torch.long).reshape(-1)
-    unknown = set(values) - set(field.params)
+    unknown = set(values) - set(field.params) - set(field.buffers)
     if unknown:
         raise InputError(f"unknown Gaussian parameters {sorted(unknown)}")
     if index.numel() == 0:
@@ -311,32 +319,26 @@ def reset_gaussians(field: GaussianField, index: torch.Tensor,
     if index.numel() and (int(index.min()) < 0 or int(index.max()) >= len(field)):
         raise InputError(f"Gaussian index out of range 0..{len(field) - 1}")
     for name, v in values.items():
-        want = (index.numel(), *field.params[name].shape[1:])
+        t = field.params.get(name, field.buffers.get(name))
+        want = (index.numel(), *t.shape[1:])
         if tuple(v.shape) != want:
             raise InputError(f"reset values for {name!r} have shape {tuple(v.shape)}, expected {want}")
 
-    def param_fn(name, p):
-        p = p.clone()
-        p[index] = values[name].to(device=p.device, dtype=p.dtype)
-        return p
+    def rows(name, t):
+        t = t.clone()
+        at = index.to(t.device)
+        if name in values:
+            t[at] = values[name].to(device=t.device, dtype=t.dtype)
+        else:  # a buffer not named
+            t[at] = field.buffer_fill[name]
+        return t
 
-    def moment_fn(_name, m):
+    def state_rows(m):
         m = m.clone()
         m[index] = 0
         return m
 
-    _edit(field, param_fn, moment_fn, names=tuple(values))
-
-
-def reset_opacities(field: GaussianField, max_opacity: float) -> None:
-    """Clamp every opacity to at most `max_opacity` (3DGS opacity reset); changed rows' moments zero."""
-    if not 0.0 < max_opacity < 1.0:
-        raise InputError(f"max_opacity must lie in (0, 1), got {max_opacity}")
-    cap = torch.logit(torch.tensor(max_opacity, dtype=torch.float64)).item()
-    changed = (field.logit_opacities.detach() > cap).nonzero().squeeze(1)
-    reset_gaussians(field, changed,
-                    {"logit_opacities": torch.full((changed.numel(),), cap,
-                                                   device=field.device, dtype=field.dtype)})
+    _edit(field, rows, state_rows, names=tuple(k for k in values if k in field.params))
 
 
 def _as_mask(field: GaussianField, mask: torch.Tensor) -> torch.Tensor:

@@ -41,7 +41,7 @@ class DensifyPruneStrategy:
     def after_frame(self, field: GaussianField, frames_mapped: int) -> torch.Tensor | None:
         """(N,) bool of the Gaussians to remove after the `frames_mapped`-th mapped frame (low
         opacity, too large, non-finite), or None when pruning is not due. The caller removes
-        them (field.remove_gaussians), with whatever it keeps per Gaussian."""
+        them (field.remove_gaussians: with every tensor the field keeps per Gaussian)."""
         if frames_mapped % self.prune_every_frames:
             return None
         return prune_mask(field, self.prune)
