@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import torch
 
+from endomd_batch.checkpoint_codec import BOOL, INT, Codec, Restore, decode_into, encode
 from endomd_batch.geometry.pinhole import MIN_Z_MM, project
 from endomd_batch.slam.mapping_loss import MapView, mapping_loss
 from endomd_batch.slam.settings import DecompositionSettings, MappingSettings
@@ -29,6 +30,7 @@ from endomd_batch.slam.transient import (
     TransientSet,
     carry_transient_set,
     init_transient_set,
+    transient_set_codec,
 )
 from endomd_batch.splat import (
     Camera,
@@ -39,7 +41,7 @@ from endomd_batch.splat import (
     RenderSettings,
     render,
 )
-from endomd_batch.splat.field import remove_gaussians
+from endomd_batch.splat.field import FIELD, remove_gaussians
 from endomd_batch.splat.render import (
     FieldRender,
     RenderResult,
@@ -86,6 +88,18 @@ class MapStats:
     recycled: int = 0  # transient slots recycled while mapping this frame
 
 
+PROVENANCE = "provenance"
+
+
+def with_provenance(field: GaussianField) -> GaussianField:
+    """Give `field` its provenance buffer: per static Gaussian the frame-store position and
+    pixel (v·W + u) it was densified from (-1: not densified from a frame), so evidence that
+    arrives later can remove what came from an artefact. The rows follow every edit of the
+    field (splat/field.py)."""
+    field.add_buffer(PROVENANCE, -1, (2,), torch.int64)
+    return field
+
+
 class StaticMapper:
     """The static field and the transient sets of the frames being mapped."""
 
@@ -106,49 +120,45 @@ class StaticMapper:
         self.last_transient: TransientSet | None = None  # the previous processed frame's set
         self.last_gated = True  # whether that frame was mapped (gate open) or fitted alone
         self.mapped_frames = 0
-        # per static Gaussian: the frame-store position and pixel (v·W + u) it was densified
-        # from, so evidence that arrives later can remove what came from an artefact
-        self.provenance = torch.zeros((0, 2), dtype=torch.int64, device=device)
+        with_provenance(self.field)
 
     @property
     def decomposition(self) -> bool:
         return self.settings.decomposition.enabled
 
+    @property
+    def provenance(self) -> torch.Tensor:
+        """(N, 2) per static Gaussian: see `with_provenance`."""
+        return self.field.buffers[PROVENANCE]
+
     # -- checkpoints ----------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        last = self.last_transient
+    def _state_codecs(self) -> dict[str, Codec]:
+        """The mapper's checkpointed attributes, in decoding order (`last_transient` refers to
+        one of `transients` when it is one)."""
+        ts_codec = transient_set_codec(self.settings.decomposition)
         return {
-            "field": self.field.state_dict(),
-            "transients": [ts.state_dict() for ts in self.transients.values()],
+            "field": FIELD,
+            "transients": Codec(
+                lambda sets: [ts_codec.encode(ts) for ts in sets.values()],
+                lambda d, r, fresh: {ts.position: ts for ts in (ts_codec.decode(x, r, None)
+                                                                for x in d)}),
             # the previous frame's set: usually one of `transients` (the same object, which
-            # window steps keep optimising), else kept on its own
-            "last_transient": None if last is None else (
-                last.position if self.transients.get(last.position) is last
-                else last.state_dict()),
-            "last_gated": self.last_gated,
-            "mapped_frames": self.mapped_frames,
-            "provenance": self.provenance.detach().cpu().clone(),
+            # window steps keep optimising; stored as its position), else kept on its own
+            "last_transient": Codec(
+                lambda last: None if last is None else (
+                    last.position if self.transients.get(last.position) is last
+                    else ts_codec.encode(last)),
+                lambda d, r, fresh: None if d is None else (
+                    self.transients[d] if isinstance(d, int) else ts_codec.decode(d, r, None))),
+            "last_gated": BOOL,
+            "mapped_frames": INT,
         }
 
+    def state_dict(self) -> dict:
+        return encode(self, self._state_codecs())
+
     def load_state_dict(self, state: dict) -> None:
-        d = self.settings.decomposition
-        self.field = GaussianField.from_state_dict(state["field"], self.settings.field, self.device)
-        self.transients = {}
-        for ts_state in state["transients"]:
-            ts = TransientSet.from_state_dict(ts_state, d, self.device)
-            self.transients[ts.position] = ts
-        last = state["last_transient"]
-        if last is None:
-            self.last_transient = None
-        elif isinstance(last, int):
-            self.last_transient = self.transients[last]
-        else:
-            self.last_transient = TransientSet.from_state_dict(last, d, self.device)
-        self.last_gated = bool(state["last_gated"])
-        self.mapped_frames = int(state["mapped_frames"])
-        prov = state.get("provenance")
-        self.provenance = (torch.full((len(self.field), 2), -1, dtype=torch.int64)
-                           if prov is None else prov).to(self.device)
+        decode_into(self, state, self._state_codecs(), Restore(None, self.device))
 
     def render(self, world_to_camera: torch.Tensor):
         with torch.no_grad():
@@ -277,11 +287,10 @@ class StaticMapper:
                                                   view.valid, pred_rgb, self.rng)
 
     def _remove(self, mask: torch.Tensor | None) -> int:
-        """Remove the static Gaussians in `mask` (with their Adam moments and provenance)."""
+        """Remove the static Gaussians in `mask` (with all the field keeps per Gaussian)."""
         n = 0 if mask is None else int(mask.sum())
         if n:
             remove_gaussians(self.field, mask)
-            self.provenance = self.provenance[~mask.to(self.provenance.device)]
         return n
 
     def _record_provenance(self, n_before: int, view: MapView) -> None:
@@ -298,7 +307,7 @@ class StaticMapper:
         u = u.round().long().clamp(0, cam.width - 1)
         v = v.round().long().clamp(0, cam.height - 1)
         rows = torch.stack([torch.full_like(u, view.position), v * cam.width + u], 1)
-        self.provenance = torch.cat([self.provenance, rows.to(self.provenance.device)])
+        self.provenance[n_before:] = rows.to(self.provenance.device)
 
     def forget_lens_pixels(self, lens_mask: np.ndarray, last_scene: np.ndarray, position: int,
                            window: int) -> int:
