@@ -27,6 +27,7 @@ import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from endomd_batch.batch.ledger_reader import LedgerReader
 from endomd_batch.batch.ledger_rows import (
     DONE,
     FAILED,
@@ -50,8 +51,9 @@ __all__ = ["DONE", "FAILED", "FINISHED", "LEDGER_NAME", "PENDING", "RUNNING", "S
            "SKIPPED", "Claim", "JobRow", "Ledger", "WorkerId", "open_existing", "pid_alive"]
 
 
-class Ledger:
-    """One connection to the ledger; open one per process (SQLite connections are not shared)."""
+class Ledger(LedgerReader):
+    """One connection to the ledger; open one per process (SQLite connections are not shared).
+    Its reads are `LedgerReader`'s."""
 
     def __init__(self, path: Path, stale_after_s: float = 120.0, read_only: bool = False):
         self.path = Path(path)
@@ -90,21 +92,6 @@ class Ledger:
         if version != str(SCHEMA_VERSION):
             raise EndoMDError(f"ledger schema {version} is not {SCHEMA_VERSION}", self.path)
 
-    def _open_read_only(self) -> None:
-        """A look at the ledger that takes no write lock (the report): no schema set-up, no
-        migration; a ledger of another schema is an error, as for a writer."""
-        try:
-            self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=60.0,
-                                      isolation_level=None)
-            self.db.row_factory = sqlite3.Row
-            row = self.db.execute(
-                "SELECT value FROM meta WHERE key='schema_version'").fetchone()
-        except sqlite3.DatabaseError as exc:
-            raise EndoMDError(f"cannot open the ledger ({exc})", self.path) from None
-        version = row[0] if row else None
-        if version != str(SCHEMA_VERSION):
-            raise EndoMDError(f"ledger schema {version} is not {SCHEMA_VERSION}", self.path)
-
     def _migrate(self, version: str) -> str:
         """Schema 2 or 3 → 4 inside the opening transaction. 3 added `outputs` (created above
         with the schema when missing) and `jobs.repair`: old finished jobs keep no output
@@ -121,16 +108,6 @@ class Ledger:
                         (str(SCHEMA_VERSION),))
         self._event(None, None, "migrated", None, f"schema {version} -> {SCHEMA_VERSION}")
         return str(SCHEMA_VERSION)
-
-    def close(self) -> None:
-        with contextlib.suppress(sqlite3.Error):
-            self.db.close()
-
-    def __enter__(self) -> Ledger:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     @contextlib.contextmanager
     def _write(self) -> Iterator[sqlite3.Connection]:
@@ -266,25 +243,10 @@ class Ledger:
         return Claim(row["seq_id"], row["stage"], json.loads(row["spec"]), row["attempts"] + 1,
                      row["input_hash"], row["config_hash"], outputs)
 
-    @staticmethod
-    def _outputs(db: sqlite3.Connection, seq_id: str, stage: str) -> tuple[OutputRecord, ...]:
-        return tuple(OutputRecord(r["path"], r["size"], r["sha256"], r["mtime_ns"], r["inode"])
-                     for r in db.execute(
-            "SELECT path, size, sha256, mtime_ns, inode FROM outputs WHERE seq_id=? AND stage=? "
-            "ORDER BY path",
-            (seq_id, stage)))
-
     def heartbeat(self, worker: WorkerId) -> None:
         with self._write() as db:
             db.execute("UPDATE jobs SET heartbeat_at=? WHERE state='running' AND worker=?",
                        (time.time(), worker.name))
-
-    def has_open_jobs(self, seq_ids: list[str]) -> bool:
-        """Whether any job of these sequences is still pending or running."""
-        row = self.db.execute(
-            "SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'running')"
-            " AND seq_id IN (SELECT value FROM json_each(?))", (json.dumps(seq_ids),)).fetchone()
-        return row[0] > 0
 
     # -- outcomes -----------------------------------------------------------------------------
     def finish(self, claim: Claim, worker: WorkerId, state: str, outcome: str, seconds: float,
@@ -340,25 +302,6 @@ class Ledger:
                 " (SELECT stage_order FROM jobs WHERE seq_id=? AND stage=?) AND state='pending'",
                 (f"not run: {stage} failed", seq_id, seq_id, stage))
         return state
-
-    # -- reading ------------------------------------------------------------------------------
-    def jobs(self, seq_ids: list[str] | None = None) -> list[JobRow]:
-        q = "SELECT * FROM jobs"
-        args: tuple = ()
-        if seq_ids is not None:
-            q += " WHERE seq_id IN (SELECT value FROM json_each(?))"
-            args = (json.dumps(seq_ids),)
-        rows = self.db.execute(q + " ORDER BY seq_order, seq_id, stage_order", args).fetchall()
-        return [JobRow(**{k: r[k] for k in JobRow.__dataclass_fields__}) for r in rows]
-
-    def outputs(self, seq_id: str, stage: str) -> tuple[OutputRecord, ...]:
-        return self._outputs(self.db, seq_id, stage)
-
-    def events(self, event: str | None = None) -> list[sqlite3.Row]:
-        if event is None:
-            return self.db.execute("SELECT * FROM events ORDER BY id").fetchall()
-        return self.db.execute("SELECT * FROM events WHERE event=? ORDER BY id",
-                               (event,)).fetchall()
 
 
 def open_existing(output_root: Path, read_only: bool = False) -> Ledger:
