@@ -13,7 +13,8 @@ from endomd_batch.config import load_config
 from endomd_batch.config.models import LensEvidenceSettings
 from endomd_batch.data.framestore import Frame
 from endomd_batch.export.exr import read_alpha_exr, read_exr_channels, write_alpha_exr
-from endomd_batch.slam.lens import LensEvidence, fill_rims, patch_ncc, rigid_flow
+from endomd_batch.slam.lens import LensEvidence, patch_ncc, rigid_flow
+from endomd_batch.slam.lens_mask import fill_rims
 from endomd_batch.slam.mapper import MapView, StaticMapper
 from endomd_batch.splat import Camera
 

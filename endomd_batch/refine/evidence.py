@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 
 from endomd_batch.refine.settings import RefineSettings
-from endomd_batch.slam.lens import LensFrame, complete_mask, lens_frame, pair_evidence
+from endomd_batch.slam.lens import LensFrame, lens_frame, pair_evidence
+from endomd_batch.slam.lens_mask import complete_mask
 from endomd_batch.slam.lens_settings import LensEvidenceSettings
 
 SATURATED_GREY = 250  # a specular highlight clips: flat for optical, not lens, reasons

@@ -25,7 +25,7 @@ of a refracting drop, which shows a moving, magnified scene; a specular highligh
 artefact whose earlier frames showed tissue) accumulates as a second log-odds field: such pixels
 are not trusted by the static map even while they are not called lens. Closed rims of lens
 evidence have their interiors filled (a drop's rim is fixed; its inside refracts the moving
-scene).
+scene: `lens_mask.py`).
 
 All functions are pure except `LensEvidence`, the accumulator, whose whole state is in
 `state_dict` (arrays and frame positions; the frames themselves are re-read on resume).
@@ -50,6 +50,7 @@ from endomd_batch.checkpoint_codec import (
 )
 from endomd_batch.geometry import pinhole
 from endomd_batch.geometry.se3 import inv
+from endomd_batch.slam.lens_mask import complete_mask
 from endomd_batch.slam.lens_settings import LensEvidenceSettings
 
 _LOG_EPS = 1.0 / 255.0  # one grey level: keeps log() finite on black pixels
@@ -219,42 +220,6 @@ def lens_frame(position: int, rgb: np.ndarray, depth: np.ndarray, valid: np.ndar
     spread = cv2.dilate(depth, k3) - cv2.erode(depth, k3)
     return LensFrame(position, tex, depth, np.asarray(valid, bool), np.asarray(pose, np.float64),
                      PatchStats.of(tex, s.patch_px), spread <= s.occlusion_rel_tol * depth)
-
-
-def fill_rims(mask: np.ndarray, max_area_px: int) -> np.ndarray:
-    """`mask` with its enclosed holes of at most `max_area_px` pixels filled (a drop's fixed rim
-    around its refracting inside). Holes touching the image border are never filled."""
-    holes = (~mask).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
-    if n <= 1:
-        return mask.copy()
-    h, w = mask.shape
-    x, y, bw, bh, area = (stats[:, i] for i in range(5))
-    touches = (x == 0) | (y == 0) | (x + bw == w) | (y + bh == h)
-    fill = ~touches & (area <= max_area_px)
-    fill[0] = False
-    return mask | fill[labels]
-
-
-def complete_mask(m: np.ndarray, s: LensEvidenceSettings) -> tuple[np.ndarray, np.ndarray]:
-    """The called mask (m ≥ threshold) with gaps narrower than the NCC's resolution closed and
-    enclosed holes filled (a drop's fixed rim around its refracting inside), and the soft
-    evidence with each filled inside raised to its rim's mean. Returns (m, mask)."""
-    called = m >= s.threshold
-    max_area = int(s.fill_max_area_fraction * m.shape[0] * m.shape[1])
-    closed = called
-    if s.rim_close_px > 1:  # gaps narrower than the NCC's own resolution do not open a rim
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (s.rim_close_px, s.rim_close_px))
-        closed = cv2.morphologyEx(called.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
-    filled = fill_rims(closed, max_area)
-    new = filled & ~called
-    if new.any():  # the inside of a closed rim takes the rim's mean evidence
-        n, labels = cv2.connectedComponents(filled.astype(np.uint8), connectivity=8)
-        sums = np.bincount(labels[called], weights=m[called], minlength=n)
-        counts = np.bincount(labels[called], minlength=n)
-        rim = (sums / np.maximum(counts, 1)).astype(np.float32)
-        m = np.where(new, np.maximum(m, rim[labels]), m)
-    return m.astype(np.float32), filled
 
 
 def _logit(p: float) -> float:
