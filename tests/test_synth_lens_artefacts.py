@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from endomd_batch.data.synth import SynthSpec, generate_sequence
-from endomd_batch.data.synth.generate import build_scene
 from endomd_batch.data.synth.lens_depth import LENS_DEPTH_MM, NEAR_DOME, corrupt_under
 from endomd_batch.data.synth.presets import hard_lens_options
+from endomd_batch.data.synth.scene import build_scene
 
 BASE = dict(frames=14, width=120, height=96, seed=11, flush_count=1, flush_frames=3)
 

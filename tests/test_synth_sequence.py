@@ -16,6 +16,7 @@ from endomd_batch.data.omni import format_intrinsics, project, read_intrinsics, 
 from endomd_batch.data.synth import SynthSpec, camera_for, generate_sequence
 from endomd_batch.data.synth import generate as gen
 from endomd_batch.data.synth.render import view_mask
+from endomd_batch.data.synth.scene import build_scene
 from endomd_batch.data.synth.writer import SUMMARY_COLUMNS
 from endomd_batch.errors import InputError
 
@@ -197,7 +198,7 @@ def test_corner_mask_is_black_with_zero_depth(severe):
 
 def test_speed_statistics_are_c3vd_like():
     spec = SynthSpec(name="speed", frames=900, seed=3, width=80, height=64)
-    poses = gen.build_scene(spec).poses
+    poses = build_scene(spec).poses
     speed = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     assert 0.17 < np.median(speed) < 0.23
     assert speed.max() <= 0.7 + 1e-6 and np.percentile(speed, 99) > 0.4
@@ -209,7 +210,7 @@ def test_speed_statistics_are_c3vd_like():
 def test_flush_travel_sets_the_blind_distance():
     spec = SynthSpec(name="travel", frames=120, seed=5, flush_count=2, flush_frames=15,
                      flush_travel_mm=6.0, width=80, height=64)
-    scene = gen.build_scene(spec)
+    scene = build_scene(spec)
     speed = np.linalg.norm(np.diff(scene.poses[:, :3, 3], axis=0), axis=1)
     for start, stop in scene.flushes:
         assert speed[start - 1:stop].sum() == pytest.approx(6.0, abs=0.05)
@@ -283,7 +284,7 @@ def test_lens_contamination_persists_drifts_and_renews(severe):
     ious = [np.sum(a & b) / max(np.sum(a | b), 1) for a, b in zip(masks, masks[1:])]
     assert np.median(ious) > 0.85  # it stays on the lens from frame to frame
     assert not np.array_equal(masks[0], masks[12])  # but moves
-    blobs = gen.build_scene(spec).blobs
+    blobs = build_scene(spec).blobs
     assert any(b.stop < spec.frames for b in blobs) and any(b.start > 0 for b in blobs)
 
 
@@ -382,7 +383,7 @@ def test_coverage_truth_flags_every_face_a_pixel_saw(severe):
 
 def test_a_retreat_backs_the_camera_up_and_comes_back():
     spec = _spec(flush_count=0, retreat_mm=2.0, retreat_at=0.5)
-    scene = gen.build_scene(spec)
+    scene = build_scene(spec)
     z = scene.poses[:, :3, 2]
     progress = np.concatenate([[0.0], np.cumsum(
         np.einsum("ij,ij->i", np.diff(scene.poses[:, :3, 3], axis=0), z[:-1]))])

@@ -1,11 +1,11 @@
 """`generate_sequence`: one synthetic degraded colonoscopy sequence, written like real C3VDv2 data.
 
-Pipeline: flush schedule → camera step lengths → colon mesh and texture → trajectory → per frame:
-render (clean) → lens drops/debris → ball-lens drops, films (`lens_artefacts`) → flush wash-out →
-encode. Every random choice comes from one `numpy.random.default_rng(spec.seed)` split into
-independent child streams per component (`_streams`), so switching a degradation off leaves the
-colon, the camera path and the other degradations unchanged, and the same spec always gives
-byte-identical files.
+Pipeline: flush schedule → camera step lengths → colon mesh and texture → trajectory (`scene`) →
+per frame: render (clean) → lens drops/debris → ball-lens drops, films (`lens_artefacts`) →
+flush wash-out → encode. Every random choice comes from one `numpy.random.default_rng(spec.seed)`
+split into independent child streams per component (`scene.streams`), so switching a degradation
+off leaves the colon, the camera path and the other degradations unchanged, and the same spec
+always gives byte-identical files.
 """
 
 from __future__ import annotations
@@ -21,41 +21,23 @@ import open3d as o3d
 from endomd_batch.coverage.obj_io import write_coverage_obj
 from endomd_batch.data.omni import C3VDV2_INTRINSICS, OmniIntrinsics, format_intrinsics
 from endomd_batch.data.synth import writer
-from endomd_batch.data.synth.colon import ColonMesh, build_colon
-from endomd_batch.data.synth.degrade import (
-    Blob,
-    apply_flush,
-    apply_lens,
-    flush_envelope,
-    plan_contamination,
-    plan_flushes,
-)
-from endomd_batch.data.synth.lens_artefacts import apply_more_lens, plan_more_lens, set_depth_modes
+from endomd_batch.data.synth.colon import ColonMesh
+from endomd_batch.data.synth.degrade import apply_flush, apply_lens, flush_envelope
+from endomd_batch.data.synth.lens_artefacts import apply_more_lens
 from endomd_batch.data.synth.lens_depth import depth_noise
 from endomd_batch.data.synth.render import Renderer
+from endomd_batch.data.synth.scene import Scene, build_scene, streams
 from endomd_batch.data.synth.spec import SynthSpec
 from endomd_batch.data.synth.texture import MucosaTexture
-from endomd_batch.data.synth.trajectory import build_trajectory, colon_span, plan_steps
 from endomd_batch.errors import InputError
 from endomd_batch.outputs_contract import GT_CLEAR_COVERAGE_NAME, SOURCE_COVERAGE_NAME
 
 FPS = 29.97  # C3VD's frame rate, for the summary sheet's speed in mm/s
 MESH_COLOUR_FOOTPRINT_MM = 0.3
-# the root's first nine child streams (the original components) and the later ones, spawned after
-# them so the first nine never change: 0–4 the later lens artefact families (stuck debris,
-# ball-lens, sliding and stuck drops, films), 5 depth modes, 6 depth noise, 7 spare
-N_BASE_STREAMS = 9
-N_LATER_STREAMS = 8
 NEW_KINDS = ("refract", "film")
 # the coverage ground truth: C3VDv2's own definition (any primary ray of any frame) in the
 # sequence folder, and the one a recording can be held to (frames outside flushes, pixels not
 # hidden by a drop or debris; a thin film veils the wall but does not hide it) beside the truth
-
-
-def _streams(seed: int) -> tuple[list[np.random.Generator], list[np.random.Generator]]:
-    root = np.random.default_rng(seed)
-    base = root.spawn(N_BASE_STREAMS)
-    return base, root.spawn(N_LATER_STREAMS)
 
 
 @dataclass(frozen=True)
@@ -89,47 +71,6 @@ def camera_for(spec: SynthSpec) -> OmniIntrinsics:
             f"not keep that aspect; try {w}×{near}"
         )
     return C3VDV2_INTRINSICS.scaled(w, h)
-
-
-@dataclass
-class _Scene:
-    colon: ColonMesh
-    texture: MucosaTexture
-    poses: np.ndarray
-    flushes: list[tuple[int, int]]
-    blobs: list[Blob]
-
-
-def build_scene(spec: SynthSpec) -> _Scene:
-    """Everything but the pixels: colon, texture, poses (as written to pose.txt), lens plan."""
-    base, later = _streams(spec.seed)
-    (r_flush, r_steps, r_colon, r_tex, r_traj, r_drops, r_debris, _r_noise, _r_fx) = base
-    flushes = plan_flushes(r_flush, spec.frames, spec.flush_count, spec.flush_frames)
-    steps = plan_steps(r_steps, spec.frames, spec.speed_median_mm, spec.speed_max_mm, flushes,
-                       spec.flush_travel_mm, spec.retreat_mm, spec.retreat_at)
-    ell0, ell1 = colon_span(steps)
-    colon = build_colon(r_colon, ell0, ell1, spec.colon_radius_mm, spec.radius_variation,
-                        spec.fold_spacing_mm, spec.fold_depth_mm, spec.bend_radius_mm)
-    texture = MucosaTexture(r_tex, ell0, ell1, colon.circumference_mm)
-    traj = build_trajectory(r_traj, colon, steps, spec.wobble_mm, spec.wobble_deg, spec.roll_deg)
-    # render with exactly the poses readers will parse from pose.txt
-    poses = np.stack([writer.parse_pose_line(writer.pose_line(p)) for p in traj.poses])
-    aspect = spec.width / spec.height
-    drops: list[Blob] = []
-    debris: list[Blob] = []
-    rr = spec.artefact_radius_range
-    if spec.drops and spec.drop_count:
-        drops = plan_contamination(r_drops, spec.frames, "drop", spec.drop_count,
-                                   spec.drop_radius, spec.drift, spec.lifetime_frames, aspect,
-                                   flushes, rr)
-    if spec.debris and spec.debris_count:
-        debris = plan_contamination(r_debris, spec.frames, "debris", spec.debris_count,
-                                    spec.debris_radius, spec.drift, spec.lifetime_frames, aspect,
-                                    flushes, rr)
-    more = plan_more_lens(spec, later, flushes)
-    set_depth_modes(spec, [drops, debris, *more], later[5])
-    blobs = [b for family in (drops, debris, *more) for b in family]
-    return _Scene(colon=colon, texture=texture, poses=poses, flushes=flushes, blobs=blobs)
 
 
 def _to_u8(image: np.ndarray) -> np.ndarray:
@@ -222,7 +163,7 @@ class _FrameMaker:
     each frame draws from its own child generators, so threads may run frames in any order."""
 
     spec: SynthSpec
-    scene: _Scene
+    scene: Scene
     renderer: Renderer
     envelope: np.ndarray  # (frames,) flush strength
     noise_rngs: list[np.random.Generator]
@@ -232,9 +173,9 @@ class _FrameMaker:
     n_view: float  # pixels inside the scope's view (the labels' denominator)
 
     @classmethod
-    def of(cls, spec: SynthSpec, scene: _Scene, renderer: Renderer) -> _FrameMaker:
+    def of(cls, spec: SynthSpec, scene: Scene, renderer: Renderer) -> _FrameMaker:
         # the last two of build_scene's nine child streams: sensor noise and flush effects
-        base, later = _streams(spec.seed)
+        base, later = streams(spec.seed)
         r_noise, r_fx = base[7:9]
         noisy = spec.depth_corruption and spec.depth_corruption_mode in ("noise", "mixed")
         return cls(spec, scene, renderer, flush_envelope(scene.flushes, spec.frames),
