@@ -16,6 +16,7 @@ from endomd_batch.export.exr import read_alpha_exr, read_exr_channels, write_alp
 from endomd_batch.slam.lens import LensEvidence, patch_ncc, rigid_flow
 from endomd_batch.slam.lens_mask import fill_rims
 from endomd_batch.slam.mapper import MapView, StaticMapper
+from endomd_batch.slam.provenance import record_provenance
 from endomd_batch.splat import Camera
 
 W, H, F, Z = 96, 80, 70.0, 50.0
@@ -203,7 +204,7 @@ def test_retroactive_clean_up_removes_only_what_came_from_the_blob():
     from endomd_batch.splat.densify import densify_from_frame
 
     densify_from_frame(mapper.field, view.rgb, view.depth, cam, view.world_to_camera, cfg.densify)
-    mapper._record_provenance(0, view)
+    record_provenance(mapper.field, 0, view, cam)
     before = {k: p.detach().clone() for k, p in mapper.field.params.items()}
     prov = mapper.provenance.clone()
     ev = LensEvidence(_settings(), K, W, H)
@@ -223,7 +224,7 @@ def test_retroactive_clean_up_removes_only_what_came_from_the_blob():
     # outside the provisional window nothing is removed
     mapper2 = StaticMapper(cfg, cam, torch.device("cpu"), np.random.default_rng(0))
     densify_from_frame(mapper2.field, view.rgb, view.depth, cam, view.world_to_camera, cfg.densify)
-    mapper2._record_provenance(0, view)
+    record_provenance(mapper2.field, 0, view, cam)
     assert mapper2.forget_lens_pixels(maps.lens_mask, ev.last_scene, 40, 32) == 0
 
 

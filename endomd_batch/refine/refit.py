@@ -24,8 +24,9 @@ from endomd_batch.config.models import EndoMDConfig
 from endomd_batch.data.framestore import Frame
 from endomd_batch.refine.pose import downsampled, refine_pose
 from endomd_batch.refine.support import SupportCounts, add_frame_votes
-from endomd_batch.slam.mapper import MapperSettings, StaticMapper, with_provenance
+from endomd_batch.slam.mapper import MapperSettings, StaticMapper
 from endomd_batch.slam.mapping_loss import MapView
+from endomd_batch.slam.provenance import with_provenance
 from endomd_batch.splat import Camera, GaussianField
 from endomd_batch.splat.field import LR_KEYS, Gaussians, remove_gaussians
 from endomd_batch.splat.settings import FieldSettings

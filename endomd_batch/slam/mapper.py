@@ -17,13 +17,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 
 from endomd_batch.checkpoint_codec import BOOL, INT, Codec, Restore, decode_into, encode
-from endomd_batch.geometry.pinhole import MIN_Z_MM, project
 from endomd_batch.slam.mapping_loss import MapView, mapping_loss
+from endomd_batch.slam.provenance import (
+    PROVENANCE,
+    lens_sourced,
+    record_provenance,
+    with_provenance,
+)
 from endomd_batch.slam.settings import DecompositionSettings, MappingSettings
 from endomd_batch.slam.transient import (
     TransientRecycling,
@@ -86,18 +90,6 @@ class MapStats:
     iterations: int
     final_loss: float
     recycled: int = 0  # transient slots recycled while mapping this frame
-
-
-PROVENANCE = "provenance"
-
-
-def with_provenance(field: GaussianField) -> GaussianField:
-    """Give `field` its provenance buffer: per static Gaussian the frame-store position and
-    pixel (v·W + u) it was densified from (-1: not densified from a frame), so evidence that
-    arrives later can remove what came from an artefact. The rows follow every edit of the
-    field (splat/field.py)."""
-    field.add_buffer(PROVENANCE, -1, (2,), torch.int64)
-    return field
 
 
 class StaticMapper:
@@ -258,7 +250,7 @@ class StaticMapper:
         added = self.static_strategy.before_frame(
             self.field, self._albedo(view, normals), depth, self.camera, view.world_to_camera,
             render=before.static if before is not None else None, normals_cam=normals)
-        self._record_provenance(n_before, view)
+        record_provenance(self.field, n_before, view, self.camera)
         return added
 
     def _draw_target(self, view: MapView, window: list[MapView]) -> MapView:
@@ -293,39 +285,14 @@ class StaticMapper:
             remove_gaussians(self.field, mask)
         return n
 
-    def _record_provenance(self, n_before: int, view: MapView) -> None:
-        """The source pixel of each Gaussian densified from `view`: its mean projected back
-        into the view (densification back-projects pixel centres, so this is exact)."""
-        new = self.field.means.detach()[n_before:]
-        if len(new) == 0:
-            return
-        w2c = view.world_to_camera.detach().to(new)
-        p = new @ w2c[:3, :3].T + w2c[:3, 3]
-        cam = self.camera
-        z = p[:, 2].clamp_min(MIN_Z_MM)  # densified means lie tens of mm away
-        u, v = project(p[:, 0], p[:, 1], z, cam.fx, cam.fy, cam.cx, cam.cy)
-        u = u.round().long().clamp(0, cam.width - 1)
-        v = v.round().long().clamp(0, cam.height - 1)
-        rows = torch.stack([torch.full_like(u, view.position), v * cam.width + u], 1)
-        self.provenance[n_before:] = rows.to(self.provenance.device)
-
     def forget_lens_pixels(self, lens_mask: np.ndarray, last_scene: np.ndarray, position: int,
                            window: int) -> int:
         """Retroactive clean-up of first sight: remove the static Gaussians densified within
-        the last `window` frames from a pixel that is now called lens artefact (`lens_mask`,
-        dilated by one pixel: a Gaussian covers its pixel's neighbours) and that was not
-        confirmed as tissue since (`last_scene`: per pixel, the position it last was). The
-        artefact is fixed to the lens, so it sat on the same pixels when those frames were
-        densified. Returns how many were removed."""
+        the last `window` frames from a pixel now called lens artefact and not confirmed as
+        tissue since (`provenance.lens_sourced`). Returns how many were removed."""
         if window <= 0 or not lens_mask.any() or len(self.field) == 0:
             return 0
-        grown = cv2.dilate(lens_mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        flat = torch.from_numpy(grown.reshape(-1)).to(self.provenance.device)
-        since = torch.from_numpy(last_scene.reshape(-1)).to(self.provenance.device)
-        src, pix = self.provenance[:, 0], self.provenance[:, 1]
-        ok = pix >= 0
-        pix_c = pix.clamp_min(0)
-        hit = ok & flat[pix_c] & (src > since[pix_c]) & (src >= position - window)
+        hit = lens_sourced(self.provenance, lens_mask, last_scene, position, window)
         return self._remove(hit.to(self.field.device))
 
     def fit_transient_only(self, view: MapView) -> MapStats:
