@@ -13,6 +13,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "endomd_batch"
+MAX_MODULE_LINES = 350  # issue 23 (400 before)
+MAX_FUNCTION_LINES = 60
 
 
 def module_name(path: Path) -> str:
@@ -84,7 +86,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
-def scan(max_lines: int = 400, max_function_lines: int = 60
+def scan(max_lines: int = MAX_MODULE_LINES, max_function_lines: int = MAX_FUNCTION_LINES
          ) -> tuple[int, list[list[str]], list[tuple[int, str]], list[tuple[int, str]]]:
     """(modules read, import cycles, modules over max_lines, functions over max_function_lines)."""
     files = sorted((ROOT / PACKAGE).rglob("*.py"))
@@ -111,8 +113,8 @@ def scan(max_lines: int = 400, max_function_lines: int = 60
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--max-lines", type=int, default=400)
-    ap.add_argument("--max-function-lines", type=int, default=60)
+    ap.add_argument("--max-lines", type=int, default=MAX_MODULE_LINES)
+    ap.add_argument("--max-function-lines", type=int, default=MAX_FUNCTION_LINES)
     args = ap.parse_args()
     n_files, found, long_modules, long_functions = scan(args.max_lines, args.max_function_lines)
     print(f"{n_files} modules; import cycles: {len(found)}; modules over {args.max_lines} "

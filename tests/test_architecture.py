@@ -1,6 +1,6 @@
 """The layout's limits hold (issue 13): no import cycle among the package's modules, counting
-imports inside functions; no module over 400 lines; no function over 60. And the checker itself
-sees a cycle when there is one."""
+imports inside functions; no module over 350 lines (issue 23; 400 before); no function over 60.
+And the checker itself sees a cycle when there is one."""
 
 import ast
 import importlib.util
