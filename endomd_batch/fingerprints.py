@@ -19,7 +19,7 @@ INGEST_CONTENT_NEUTRAL: dict[str, Any] = {"workers": 0}
 
 # Config sections that do not change what the SLAM computes: the device name (cuda:0 vs cuda:1),
 # the later stages' settings, and how often it checkpoints.
-SLAM_NEUTRAL_SECTIONS = ("device", "export", "evaluation", "checkpoint")
+SLAM_NEUTRAL_SECTIONS = ("device", "export", "evaluation", "checkpoint", "coverage")
 
 
 def hash_json(obj: Any) -> str:

@@ -174,3 +174,21 @@ def test_cell_deg_must_divide_the_circle():
     assert CoverageSettings(cell_deg=7.5).angle_cells == 48
     with pytest.raises(ValueError, match="does not divide 360"):
         CoverageSettings(cell_deg=7.0)
+
+
+def test_coverage_settings_leave_the_slam_and_refine_hashes_alone():
+    """The coverage stage comes after them: its section must not make a rerun redo the SLAM
+    (the hashes equal those of a config without the section, as before the stage existed)."""
+    from endomd_batch.config import EndoMDConfig
+    from endomd_batch.fingerprints import (
+        checkpoint_config_hash,
+        refine_config_hash,
+        slam_config_hash,
+    )
+
+    base = EndoMDConfig().model_dump(mode="json")
+    other = EndoMDConfig(coverage=CoverageSettings(cell_mm=2.0, view="store")).model_dump(
+        mode="json")
+    without = {k: v for k, v in base.items() if k != "coverage"}
+    for h in (slam_config_hash, refine_config_hash, checkpoint_config_hash):
+        assert h(base) == h(other) == h(without), h.__name__
