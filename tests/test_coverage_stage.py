@@ -129,3 +129,17 @@ def test_disabling_the_stage_removes_the_earlier_outputs(run, tmp_path):
                    "reason": "no coverage.json (coverage stage not run, disabled or failed)"}
     res = _process(manifest)  # and back on: the same outputs as the first run
     assert res.returncode == 0 and outs.coverage_json.is_file(), res.stderr[-2000:]
+
+
+def test_export_command_rebuilds_the_coverage_from_the_new_mesh(run):
+    _, _, _, outs = run
+    mesh_before = outs.mesh.read_bytes()
+    tube_before = read_coverage_ply(outs.coverage_ply)[0]
+    res = subprocess.run([sys.executable, "-m", "endomd_batch", "export", str(outs.root),
+                          "--set", "export.voxel_mm=1.5", "--set", "export.trunc_mm=6"],
+                         capture_output=True, text=True, env=ENV, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "coverage" in res.stderr and outs.mesh.read_bytes() != mesh_before
+    # the tube's radii now come from the coarser mesh
+    tube = read_coverage_ply(outs.coverage_ply)[0]
+    assert tube.shape == tube_before.shape and not np.allclose(tube, tube_before, atol=1e-4)

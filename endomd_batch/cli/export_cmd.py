@@ -1,4 +1,5 @@
-"""`endomd-batch export`: rebuild the exports (mesh.ply) of finished runs without the SLAM."""
+"""`endomd-batch export`: rebuild the exports (mesh.ply, then the coverage that ray-casts it) of
+finished runs without the SLAM."""
 
 from __future__ import annotations
 
@@ -41,13 +42,14 @@ def export(
             failed += 1
             print(f"error: {out.name}: {exc}", file=sys.stderr)
             continue
-        spec = JobSpec(out.name, "export", "", str(out), None, None,
-                       cfg.model_dump(mode="json"), force=True)
-        res = execute(spec, export_device(cfg.device))
-        if res.state == "failed":
-            failed += 1
-            print(f"error: {out.name}: {res.note}", file=sys.stderr)
-        else:
+        for stage in ("export", "coverage"):  # the coverage reads the mesh just written
+            spec = JobSpec(out.name, stage, "", str(out), None, None,
+                           cfg.model_dump(mode="json"), force=True)
+            res = execute(spec, export_device(cfg.device))
+            if res.state == "failed":
+                failed += 1
+                print(f"error: {out.name}: {res.note}", file=sys.stderr)
+                break
             console.print(f"{out.name}: {res.note or res.outcome} ({res.seconds:.1f} s)")
     if failed:
         raise typer.Exit(2)
