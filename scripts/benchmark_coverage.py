@@ -34,8 +34,8 @@ sys.path.insert(0, str(ROOT))
 
 from endomd_batch.coverage.compute import compute_coverage  # noqa: E402
 from endomd_batch.data.framestore import FrameStore  # noqa: E402
-from endomd_batch.evaluate.sequence import run_config  # noqa: E402
 from endomd_batch.evaluate.coverage import grid_arrays, truth_on_grid  # noqa: E402
+from endomd_batch.evaluate.sequence import run_config  # noqa: E402
 
 START_MM = 15.0
 
