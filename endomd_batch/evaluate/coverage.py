@@ -87,7 +87,7 @@ def compare(doc: dict, truth: Path, map_from_world: np.ndarray) -> dict:
     length = float(doc["explored_length_mm"])
     return {
         "available": True,
-        "truth": str(truth),
+        "truth": truth.name,  # a file name: an absolute path would differ between output roots
         "fraction_true": round(true_fraction, 6),
         "fraction_error": round(float(doc["fraction"]) - true_fraction, 6),
         "blind_iou": round(iou, 6),
