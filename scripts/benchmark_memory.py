@@ -62,7 +62,7 @@ def evaluate(out: Path, store: Path, labels: list[int]) -> dict:
     with FrameStore(store) as s:
         gt = s.poses_gt
     rows = read_frames_csv(SequenceOutputs(out).frames_csv)
-    gate = np.array([int(r["gate"]) for r in rows], bool)
+    gate = np.array([r.gate for r in rows], bool)
     flush = np.array(labels, bool)[: len(gate)]
     err = position_errors_mm(est, gt)
     recov, recov_err = [], []
@@ -80,8 +80,8 @@ def evaluate(out: Path, store: Path, labels: list[int]) -> dict:
         "open_on_clean": float(gate[~flush].mean()),
         "recover_frames": recov,
         "recover_err": recov_err,
-        "track_s": float(np.mean([float(r["track_ms"]) for r in rows]) / 1000),
-        "map_s": float(np.mean([float(r["map_ms"]) for r in rows]) / 1000),
+        "track_s": float(np.mean([r.track_ms for r in rows]) / 1000),
+        "map_s": float(np.mean([r.map_ms for r in rows]) / 1000),
     }
 
 

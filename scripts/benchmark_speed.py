@@ -53,12 +53,12 @@ def child(args: argparse.Namespace) -> None:
     run_slam_stage(Path(args.store), out, cfg)
     wall = time.perf_counter() - t0
     rows = read_frames_csv(SequenceOutputs(out).frames_csv)[1:]  # first frame: initialisation, warm-up
-    track = [float(r["track_ms"]) / 1000 for r in rows]
-    mapping = [float(r["map_ms"]) / 1000 for r in rows]
+    track = [r.track_ms / 1000 for r in rows]
+    mapping = [r.map_ms / 1000 for r in rows]
     res = {
         "device": args.device, "backend": args.backend, "sequence": args.name,
         "frames": len(rows), "track_s_sum": sum(track), "map_s_sum": sum(mapping),
-        "mapped_frames": sum(r["mapped"] == "1" for r in rows),
+        "mapped_frames": sum(r.mapped for r in rows),
         "stage_wall_s": wall,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "peak_cuda_mb": (torch.cuda.max_memory_allocated() / 2**20

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import filecmp
 
 import numpy as np
@@ -28,17 +29,16 @@ reference = reference_fixture(OVERRIDES)
 
 def test_outputs_carry_the_evidence(reference):
     rows = read_frames_csv(reference / "frames.csv")
-    assert "lens_fraction" in rows[0]
-    fractions = [float(r["lens_fraction"]) for r in rows]
+    fractions = [r.lens_fraction for r in rows]
     assert all(0.0 <= f <= 1.0 for f in fractions)
     exrs = sorted((reference / "transient").iterdir())
     assert len(exrs) == len(rows)
     for p, row in zip(exrs, rows):
-        assert p.name == f"{int(row['frame']):04d}.exr"
+        assert p.name == f"{row.frame:04d}.exr"
         ch = read_exr_channels(p)
         assert set(ch) == {"Y", "lens"}
         # frames.csv's share of pixels called lens is the EXR mask's
-        assert abs(float(row["lens_fraction"]) - float((ch["Y"] > 0).mean())) < 1e-4
+        assert abs(row.lens_fraction - float((ch["Y"] > 0).mean())) < 1e-4
         lens = ch["lens"]
         assert 0.0 <= lens.min() and lens.max() <= 1.0
         # the mask the tool stands behind is the evidence where it calls lens, 0 elsewhere
@@ -63,9 +63,9 @@ def test_resume_with_lens_evidence_equals_an_uninterrupted_run(store, reference,
         ca, cb = read_exr_channels(p), read_exr_channels(tmp_path / "transient" / p.name)
         for k in ca:
             np.testing.assert_array_equal(ca[k], cb[k])
-    fa = [{k: v for k, v in r.items() if not k.endswith("_ms")}
+    fa = [dataclasses.replace(r, track_ms=0.0, map_ms=0.0)
           for r in read_frames_csv(reference / "frames.csv")]
-    fb = [{k: v for k, v in r.items() if not k.endswith("_ms")}
+    fb = [dataclasses.replace(r, track_ms=0.0, map_ms=0.0)
           for r in read_frames_csv(tmp_path / "frames.csv")]
     assert fa == fb
 
@@ -74,8 +74,8 @@ def test_evidence_without_the_transient_field(store, tmp_path, one_torch_thread)
     """Decomposition off: the evidence still weights the static map and is exported alone."""
     run_slam_stage(store, tmp_path, load_config(None, OVERRIDES + ["decomposition.enabled=false"]))
     rows = read_frames_csv(tmp_path / "frames.csv")
-    assert all(r["transient_fraction"] == "" for r in rows)
-    assert all(r["lens_fraction"] != "" for r in rows)
+    assert all(r.transient_fraction is None for r in rows)
+    assert all(r.lens_fraction is not None for r in rows)
     exrs = sorted((tmp_path / "transient").iterdir())
     assert len(exrs) == len(rows)
     ch = read_exr_channels(exrs[-1])

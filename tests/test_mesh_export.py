@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from endomd_batch.export.frames_csv import FrameRow
 from endomd_batch.export.mesh import (
     canonical_mesh,
     fuse_tsdf,
@@ -104,11 +105,17 @@ def test_canonical_mesh_bytes_do_not_depend_on_extraction_order(tmp_path, settin
     assert not list(tmp_path.glob(".*.part*"))  # atomic writes leave no temporary behind
 
 
+def frame_row(frame: int, keyframe: bool, gate: bool = True) -> FrameRow:
+    return FrameRow(frame=frame, gate=gate, rho=0.5, n_valid=100, relocalized=False,
+                    keyframe=keyframe, track_ms=1.0, map_ms=1.0, n_static=10, path="tracked",
+                    mapped=True)
+
+
 def test_only_reliable_keyframes_are_fused():
-    rows = [{"frame": "0", "keyframe": "1", "gate": "1"}, {"frame": "1", "keyframe": "0", "gate": "1"},
-            {"frame": "2", "keyframe": "1", "gate": "0"}, {"frame": "3", "keyframe": "1", "gate": "1"}]
+    rows = [frame_row(0, keyframe=True), frame_row(1, keyframe=False),
+            frame_row(2, keyframe=True, gate=False), frame_row(3, keyframe=True)]
     assert reliable_keyframes(rows, 10) == [0, 3]
-    many = [{"frame": str(i), "keyframe": "1", "gate": "1"} for i in range(100)]
+    many = [frame_row(i, keyframe=True) for i in range(100)]
     picked = reliable_keyframes(many, 5)
     assert picked == [0, 25, 50, 74, 99]
 

@@ -12,6 +12,7 @@ import pytest
 
 from endomd_batch.config import load_config
 from endomd_batch.evaluate.trajectory import ate
+from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import write_tum
 from endomd_batch.geometry.se3 import exp_so3, from_rt
 from endomd_batch.report.lens import lens_timeline, top_coverage_frames
@@ -173,9 +174,7 @@ def mask_run(tmp_path):
         for f in frames:
             w.writerow([f, int(f not in (5, 7)), 0.1 if f in (5, 7) else 0.8, 100, 0, 0, 1, 1,
                         10, "tracked", 1, 0.0])
-    with open(tmp_path / "frames.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return tmp_path, rows, masks
+    return tmp_path, read_frames_csv(tmp_path / "frames.csv"), masks
 
 
 def test_lens_timeline_coverage_is_the_masks_share_at_or_above_the_threshold(mask_run):
@@ -217,7 +216,7 @@ def test_lens_timeline_without_lens_channel_or_labels(mask_run):
     out, rows, masks = mask_run
     for f in (5, 7):
         _write_exr(out / "transient" / f"{f:04d}.exr", masks[f][0])
-    rows = [dict(r, lens_fraction="0.25") for r in rows]  # a later frames.csv column
+    rows = [dataclasses.replace(r, lens_fraction=0.25) for r in rows]  # lens evidence on
     tl = lens_timeline(out, rows, load_config(None), None)
     assert tl.lens is None and tl.flush is None and tl.flush_intervals() == []
     assert tl.lens_fraction.tolist() == [0.25] * len(rows)

@@ -164,14 +164,16 @@ def test_stage_writes_the_contract_and_reruns_from_the_cache_identically(flush_s
     ts, poses = read_tum(tmp_path / "out" / "trajectory.txt")
     with FrameStore(store) as s:
         assert ts.tolist() == s.frame_index.tolist()
+    header = (tmp_path / "out" / "frames.csv").read_text().splitlines()[0]
+    assert tuple(header.split(",")) == COLUMNS + MAP_COLUMNS  # no lens column without evidence
     rows = read_frames_csv(tmp_path / "out" / "frames.csv")
-    assert tuple(rows[0].keys()) == COLUMNS + MAP_COLUMNS and len(rows) == len(ts)
+    assert len(rows) == len(ts) and all(r.lens_fraction is None for r in rows)
     # the mapping statistics account for the static map's size, row by row
     n = 0
     for r in rows:
-        assert int(r["n_static"]) == n + int(r["map_added"]) - int(r["map_pruned"])
-        n = int(r["n_static"])
-    assert {r["path"] for r in rows} >= {"init", "tracked", "lost"}
+        assert r.n_static == n + r.map_added - r.map_pruned
+        n = r.n_static
+    assert {r.path for r in rows} >= {"init", "tracked", "lost"}
     g = read_ply(tmp_path / "out" / "static_gaussians.ply")
     assert len(g.means) == first.n_static > 300
     assert np.isfinite(g.means.numpy()).all()

@@ -22,6 +22,7 @@ from endomd_batch.coverage.settings import CoverageSettings
 from endomd_batch.coverage.source_view import SourceCamera, source_camera, source_points
 from endomd_batch.coverage.tube import TubeGrid, build_tube, tube_triangles
 from endomd_batch.errors import InputError
+from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.outputs_contract import SequenceOutputs
 
 SCHEMA_VERSION = 1
@@ -59,7 +60,7 @@ def _mesh_scene(path: Path):
     return scene
 
 
-def _views(outs: SequenceOutputs, store, rows, by_frame: dict, settings: CoverageSettings,
+def _views(outs: SequenceOutputs, store, rows: list[FrameRow], by_frame: dict, settings: CoverageSettings,
            source: SourceCamera | None) -> Iterator[FrameRays]:
     """The gate-open frames with a pose, one at a time: through the source's omni view when
     `source` is given, else through the store's view."""
@@ -69,8 +70,8 @@ def _views(outs: SequenceOutputs, store, rows, by_frame: dict, settings: Coverag
     view = scope_view(store)
     cam, flat = camera_rays(store.K, store.width, store.height, settings.pixel_stride)
     for r in rows:
-        f = int(r["frame"])
-        if r.get("gate") != "1" or f not in by_frame or f not in position:
+        f = r.frame
+        if not r.gate or f not in by_frame or f not in position:
             continue
         lens_ok = None
         mask = outs.masks / mask_name(f)
@@ -144,7 +145,6 @@ def compute_coverage(out_dir: Path, store_path: Path, settings: CoverageSettings
                      ) -> CoverageResult:
     """Write `out_dir`'s coverage outputs; InputError when an input is missing or unusable."""
     from endomd_batch.data.framestore import FrameStore
-    from endomd_batch.export.frames_csv import read_frames_csv
     from endomd_batch.export.tum import read_tum
 
     t0 = time.perf_counter()
@@ -165,7 +165,7 @@ def compute_coverage(out_dir: Path, store_path: Path, settings: CoverageSettings
     lo, hi = float(s_cam.min()), float(s_cam.max())
     grid = build_tube(scene, line, lo, max(hi, lo + settings.cell_mm), settings.cell_mm,
                       settings.angle_cells)
-    n_views = sum(1 for r in rows if r.get("gate") == "1" and int(r["frame"]) in by_frame)
+    n_views = sum(1 for r in rows if r.gate and r.frame in by_frame)
     with FrameStore(store_path) as store:
         source = (source_camera(store, settings.pixel_stride)
                   if settings.view == "source" and settings.use_depth else None)

@@ -13,6 +13,7 @@ from endomd_batch.data.framestore import FrameStore
 from endomd_batch.evaluate.groundtruth import GroundTruth
 from endomd_batch.evaluate.renders import StaticRenderer, TransientOutputs
 from endomd_batch.evaluate.trajectory import associate
+from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.export.tum import read_tum
 from endomd_batch.outputs_contract import PLOTS_DIR, SequenceOutputs
 
@@ -35,12 +36,12 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _flags(rows: list[dict[str, str]]) -> dict[int, dict[str, bool]]:
-    return {int(r["frame"]): {"closed": r["gate"] == "0", "reloc": r["relocalized"] == "1"
-                              or r.get("path") in ("relocalized", "reanchored")} for r in rows}
+def _flags(rows: list[FrameRow]) -> dict[int, dict[str, bool]]:
+    return {r.frame: {"closed": not r.gate, "reloc": r.relocalized
+                      or r.path in ("relocalized", "reanchored")} for r in rows}
 
 
-def trajectory_figure(out_dir: Path, rows: list[dict[str, str]], metrics: dict, path: Path) -> Path:
+def trajectory_figure(out_dir: Path, rows: list[FrameRow], metrics: dict, path: Path) -> Path:
     """Estimate (aligned onto GT with the ATE's SE(3)) vs GT, top (x–z) and side (y–z) views."""
     outs = SequenceOutputs(out_dir)
     ts_e, P = read_tum(outs.trajectory)
@@ -81,12 +82,12 @@ def trajectory_figure(out_dir: Path, rows: list[dict[str, str]], metrics: dict, 
     return _save(fig, path)
 
 
-def rho_figure(out_dir: Path, rows: list[dict[str, str]], cfg: EndoMDConfig,
+def rho_figure(out_dir: Path, rows: list[FrameRow], cfg: EndoMDConfig,
                gt: GroundTruth | None, path: Path) -> Path:
     """ρ_t per frame with the gate threshold τ_ρ; gate-closed (and flushed) frames shaded."""
-    f = np.asarray([int(r["frame"]) for r in rows])
-    rho = np.asarray([float(r["rho"]) for r in rows])
-    closed = np.asarray([r["gate"] == "0" for r in rows])
+    f = np.asarray([r.frame for r in rows])
+    rho = np.asarray([r.rho for r in rows])
+    closed = np.asarray([not r.gate for r in rows])
     tau = cfg.gate.min_match_fraction
     fig = _figure(figsize=(10, 3.2))
     ax = fig.add_subplot(1, 1, 1)
@@ -107,14 +108,13 @@ def rho_figure(out_dir: Path, rows: list[dict[str, str]], cfg: EndoMDConfig,
 
 
 def strip_figure(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
-                 rows: list[dict[str, str]], path: Path) -> Path:
+                 rows: list[FrameRow], path: Path) -> Path:
     """A few frames: observed / composite / static render / transient alpha."""
     outs = SequenceOutputs(out_dir)
     ts, P = read_tum(outs.trajectory)
     pose_of = {int(round(t)): T for t, T in zip(ts, P)}
     pos_of = {int(i): p for p, i in enumerate(store.frame_index)}
-    frames = [int(r["frame"]) for r in rows if int(r["frame"]) in pose_of
-              and int(r["frame"]) in pos_of]
+    frames = [r.frame for r in rows if r.frame in pose_of and r.frame in pos_of]
     k = min(cfg.evaluation.strip_frames, len(frames))
     pick = [frames[int(j)] for j in np.linspace(0, len(frames) - 1, k).round()] if k else []
     renderer = StaticRenderer(outs.static_ply, store.K, store.width,
@@ -161,7 +161,6 @@ def sequence_plots(out_dir: Path, cfg: EndoMDConfig | None = None,
 
     from endomd_batch.evaluate.groundtruth import default_gt_dir, load_groundtruth
     from endomd_batch.evaluate.sequence import run_config
-    from endomd_batch.export.frames_csv import read_frames_csv
 
     out_dir = Path(out_dir)
     outs = SequenceOutputs(out_dir)

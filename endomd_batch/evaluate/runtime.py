@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _floats(rows: list[dict[str, str]], key: str) -> np.ndarray:
-    return np.asarray([float(r[key]) for r in rows], np.float64)
+from endomd_batch.export.frames_csv import FrameRow
 
 
-def runtime_metrics(rows: list[dict[str, str]], run_info: dict | None = None) -> dict:
+def runtime_metrics(rows: list[FrameRow], run_info: dict | None = None) -> dict:
     """Tracking and mapping s/frame (mean over processed frames) and the throughput they allow.
 
     track_ms/map_ms are wall-clock times measured by the SLAM loop per frame on the run's device
@@ -18,9 +16,9 @@ def runtime_metrics(rows: list[dict[str, str]], run_info: dict | None = None) ->
     """
     if not rows:
         return {"available": False, "reason": "frames.csv has no frames"}
-    track = _floats(rows, "track_ms") / 1000.0
-    mapping = _floats(rows, "map_ms") / 1000.0
-    mapped = np.asarray([r.get("mapped", "1") == "1" for r in rows])
+    track = np.asarray([r.track_ms for r in rows], np.float64) / 1000.0
+    mapping = np.asarray([r.map_ms for r in rows], np.float64) / 1000.0
+    mapped = np.asarray([r.mapped for r in rows])
     total = track + mapping
     return {
         "available": True,

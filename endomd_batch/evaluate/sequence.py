@@ -22,7 +22,7 @@ from endomd_batch.evaluate.lpips import lpips_metric
 from endomd_batch.evaluate.renders import StaticRenderer, TransientOutputs
 from endomd_batch.evaluate.runtime import runtime_metrics
 from endomd_batch.evaluate.trajectory import associate, ate, rpe
-from endomd_batch.export.frames_csv import read_frames_csv
+from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.export.tum import read_tum
 from endomd_batch.outputs_contract import (
     GT_CLEAR_COVERAGE_NAME,
@@ -87,15 +87,15 @@ def _mean(xs: list) -> float | None:
     return float(np.mean(xs)) if xs else None
 
 
-def gate_metrics(rows: list[dict[str, str]], gt: GroundTruth | None) -> dict:
+def gate_metrics(rows: list[FrameRow], gt: GroundTruth | None) -> dict:
     """Gate closed (g_t = 0) as a detector of flushed frames (labels.csv `flush`)."""
     if gt is None or not gt.labels:
         return _unavailable("no labels.csv in the ground truth")
-    rows = [r for r in rows if int(r["frame"]) in gt.labels]
+    rows = [r for r in rows if r.frame in gt.labels]
     if not rows:
         return _unavailable("labels.csv names none of the processed frames")
-    closed = np.asarray([r["gate"] == "0" for r in rows])
-    flush = np.asarray([gt.labels[int(r["frame"])].get("flush", 0.0) > 0.5 for r in rows])
+    closed = np.asarray([not r.gate for r in rows])
+    flush = np.asarray([gt.labels[r.frame].get("flush", 0.0) > 0.5 for r in rows])
     tp = int(np.sum(closed & flush))
     return {
         "available": True,
@@ -217,7 +217,7 @@ def _transient_section(acc: _Scores, tr: TransientOutputs, gt: GroundTruth | Non
 
 
 def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
-                  gt: GroundTruth | None, rows: list[dict[str, str]]) -> tuple[dict, dict]:
+                  gt: GroundTruth | None, rows: list[FrameRow]) -> tuple[dict, dict]:
     """PSNR / SSIM / LPIPS, depth RMSE and transient-mask scores over the processed frames."""
     ev = cfg.evaluation
     outs = SequenceOutputs(out_dir)
@@ -228,7 +228,7 @@ def image_metrics(out_dir: Path, store: FrameStore, cfg: EndoMDConfig,
     ts, P = read_tum(outs.trajectory)
     pose_of = {int(round(t)): T for t, T in zip(ts, P)}
     pos_of = {int(i): p for p, i in enumerate(store.frame_index)}
-    frames = [int(r["frame"]) for r in rows][:: ev.render_stride_frames]
+    frames = [r.frame for r in rows][:: ev.render_stride_frames]
     frames = [i for i in frames if i in pose_of and i in pos_of]
     if not frames:
         reason = "no processed frame has both a pose and a frame in the store"

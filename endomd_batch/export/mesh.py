@@ -16,6 +16,7 @@ import numpy as np
 
 from endomd_batch.atomic import atomic_path
 from endomd_batch.errors import InputError
+from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.export.open3d_core import open3d_core
 from endomd_batch.export.settings import ExportSettings
 from endomd_batch.outputs_contract import SequenceOutputs
@@ -40,10 +41,10 @@ class MeshResult:
     seconds: float
 
 
-def reliable_keyframes(rows: list[dict[str, str]], max_views: int) -> list[int]:
+def reliable_keyframes(rows: list[FrameRow], max_views: int) -> list[int]:
     """Original frame indices of the keyframes with an open gate (frames.csv rows), at most
     `max_views` of them, evenly spaced."""
-    frames = [int(r["frame"]) for r in rows if r.get("keyframe") == "1" and r.get("gate") == "1"]
+    frames = [r.frame for r in rows if r.keyframe and r.gate]
     if len(frames) > max_views:
         pick = np.linspace(0, len(frames) - 1, max_views).round().astype(int)
         frames = [frames[i] for i in pick]
@@ -134,7 +135,6 @@ def write_mesh(path: Path, mesh) -> None:
 def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> MeshResult:
     """Fuse `out_dir`'s static field at its reliable keyframes into `out_dir/mesh.ply`."""
     from endomd_batch.data.framestore import FrameStore
-    from endomd_batch.export.frames_csv import read_frames_csv
     from endomd_batch.export.tum import read_tum
 
     t0 = time.perf_counter()

@@ -228,7 +228,7 @@ def run_refine_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
         if len(rows) != len(store) or len(poses) != len(store):
             raise InputError(f"the online outputs hold {len(rows)} frames, the store "
                              f"{len(store)}: rerun the slam stage", online.root)
-        reliable = [r["gate"] == "1" for r in rows]
+        reliable = [r.gate for r in rows]
         tag = hash_json([SCHEMA, store_hash(store.attrs), refine_config_hash(
             cfg.model_dump(mode="json")), hash_files(online_inputs(online)),
             resolve_backend(cfg.render, device)])

@@ -28,6 +28,7 @@ from endomd_batch.evaluate.summary import (
     summary_rows,
     write_summary,
 )
+from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.outputs_contract import (
     METRICS_NAME,
     REPORT_DIR,
@@ -197,7 +198,7 @@ def _figure_html(fig, div_id: str, post_script: str | None = None) -> str:
                        validate=not isinstance(fig, dict))
 
 
-def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
+def _view3d_section(seq_dir: Path, m: dict, rows: list[FrameRow], K, size) -> str:
     from endomd_batch.report.view3d import (
         DIV_ID,
         LINK_CAMERAS_JS,
@@ -225,7 +226,7 @@ def _view3d_section(seq_dir: Path, m: dict, rows: list[dict], K, size) -> str:
             + (". " + "; ".join(html.escape(n) for n in notes) if notes else "") + ".</p>")
 
 
-def _lens_section(seq_dir: Path, page_dir: Path, rows: list[dict], cfg: EndoMDConfig,
+def _lens_section(seq_dir: Path, page_dir: Path, rows: list[FrameRow], cfg: EndoMDConfig,
                   store) -> str:
     from endomd_batch.evaluate.groundtruth import default_gt_dir, read_labels
     from endomd_batch.report.lens import (
@@ -273,7 +274,6 @@ def _lens_section(seq_dir: Path, page_dir: Path, rows: list[dict], cfg: EndoMDCo
 
 def sequence_page(seq_dir: Path, page_dir: Path, state: SequenceState | None = None) -> Path:
     from endomd_batch.data.framestore import FrameStore
-    from endomd_batch.export.frames_csv import read_frames_csv
 
     outs = SequenceOutputs(seq_dir)
     m = read_metrics(outs.metrics)

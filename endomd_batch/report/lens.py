@@ -23,6 +23,7 @@ from endomd_batch.atomic import write_bytes_atomic, write_text_atomic
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.errors import InputError
 from endomd_batch.export.exr import CHANNEL, LENS_CHANNEL, mask_name, read_exr_channels
+from endomd_batch.export.frames_csv import FrameRow
 from endomd_batch.export.transient import MASK_DIR
 
 # colours that stand out on the red-pink mucosa: the transient mask as a green tint (outlined
@@ -93,19 +94,21 @@ def _runs(frames: np.ndarray, on: np.ndarray | None) -> list[tuple[float, float]
     return out
 
 
-def _column(rows: list[dict[str, str]], name: str) -> np.ndarray | None:
-    if not rows or name not in rows[0]:
+def _lens_fractions(rows: list[FrameRow]) -> np.ndarray | None:
+    """frames.csv's lens_fraction per row (NaN: an empty cell); None when no row has one (the
+    writer writes the column only then)."""
+    if all(r.lens_fraction is None for r in rows):
         return None
-    return np.asarray([float(r[name]) if r.get(name, "") not in ("", None) else np.nan
-                       for r in rows], np.float64)
+    return np.asarray([np.nan if r.lens_fraction is None else r.lens_fraction for r in rows],
+                      np.float64)
 
 
-def lens_timeline(out_dir: Path, rows: list[dict[str, str]], cfg: EndoMDConfig,
+def lens_timeline(out_dir: Path, rows: list[FrameRow], cfg: EndoMDConfig,
                   labels: dict[int, dict[str, float]] | None) -> LensTimeline:
     """The timeline's numbers from the run's outputs (masks read once, frame by frame)."""
     from endomd_batch.evaluate.renders import TransientOutputs
 
-    frames = np.asarray([int(r["frame"]) for r in rows], np.int64)
+    frames = np.asarray([r.frame for r in rows], np.int64)
     thr = cfg.evaluation.mask_threshold
     cov = np.full(len(frames), np.nan)
     lens = np.full(len(frames), np.nan)
@@ -132,8 +135,8 @@ def lens_timeline(out_dir: Path, rows: list[dict[str, str]], cfg: EndoMDConfig,
         flush = np.asarray([labels.get(f, {}).get("flush", 0.0) > 0.5 for f in frames.tolist()])
     return LensTimeline(
         frames=frames, coverage=cov, lens=lens if has_lens else None,
-        lens_fraction=_column(rows, "lens_fraction"), rho=_column(rows, "rho"),
-        gate_open=np.asarray([r["gate"] != "0" for r in rows], bool), flush=flush,
+        lens_fraction=_lens_fractions(rows), rho=np.asarray([r.rho for r in rows], np.float64),
+        gate_open=np.asarray([r.gate for r in rows], bool), flush=flush,
         tau=cfg.gate.min_match_fraction, threshold=thr)
 
 

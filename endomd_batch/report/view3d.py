@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from endomd_batch.export.frames_csv import FrameRow
 from endomd_batch.export.open3d_core import open3d_core
 from endomd_batch.export.tum import read_tum
 from endomd_batch.outputs_contract import SequenceOutputs
@@ -226,7 +227,7 @@ def _heavy_traces(data: SceneData) -> list[dict]:
     return heavy
 
 
-def _trajectory_layers(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
+def _trajectory_layers(data: SceneData, rows: list[FrameRow], K: np.ndarray | None,
                        size: tuple[int, int] | None) -> list[tuple]:
     """(name, group, xyz, style) of every layer drawn in both scenes: the trajectories, the
     frames' events and the keyframe frusta."""
@@ -236,25 +237,23 @@ def _trajectory_layers(data: SceneData, rows: list[dict[str, str]], K: np.ndarra
     if data.gt is not None:
         layers.append(("ground truth (aligned)", "gt", data.gt,
                        dict(mode="lines", line=dict(color="#333", width=4, dash="dash"))))
-    row_of = {int(r["frame"]): r for r in rows}
+    row_of = {r.frame: r for r in rows}
     idx = {f: i for i, f in enumerate(data.frames)}
 
     def pick(pred):
         return [idx[f] for f in data.frames if f in row_of and pred(row_of[f])]
 
     for name, group, pred, sym, color in (
-            ("gate closed", "closed", lambda r: r["gate"] == "0", "x", "#d62728"),
-            ("relocalized", "reloc", lambda r: r.get("path") == "relocalized"
-             or (r.get("relocalized") == "1" and r.get("path") != "reanchored"), "diamond",
-             "#2ca02c"),
-            ("re-anchored", "reanch", lambda r: r.get("path") == "reanchored", "square",
-             "#ff7f0e"),
-            ("lost", "lost", lambda r: r.get("path") == "lost", "circle-open", "#000")):
+            ("gate closed", "closed", lambda r: not r.gate, "x", "#d62728"),
+            ("relocalized", "reloc", lambda r: r.path == "relocalized"
+             or (r.relocalized and r.path != "reanchored"), "diamond", "#2ca02c"),
+            ("re-anchored", "reanch", lambda r: r.path == "reanchored", "square", "#ff7f0e"),
+            ("lost", "lost", lambda r: r.path == "lost", "circle-open", "#000")):
         sel = pick(pred)
         if sel:
             layers.append((f"{name} ({len(sel)})", group, data.est[sel],
                            dict(mode="markers", marker=dict(symbol=sym, size=5, color=color))))
-    kf = [data.poses[f] for f in data.frames if f in row_of and row_of[f].get("keyframe") == "1"]
+    kf = [data.poses[f] for f in data.frames if f in row_of and row_of[f].keyframe]
     if kf:
         ext = [data.est]
         if data.mesh is not None:
@@ -286,7 +285,7 @@ def _scene_layout(data: SceneData) -> dict:
     return scene
 
 
-def view_figure(data: SceneData, rows: list[dict[str, str]], K: np.ndarray | None,
+def view_figure(data: SceneData, rows: list[FrameRow], K: np.ndarray | None,
                 size: tuple[int, int] | None):
     """The two-scene plotly figure (mesh | Gaussians), trajectory layers in both, as a figure
     dict (serialise with validate=False)."""
