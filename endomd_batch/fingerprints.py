@@ -1,6 +1,6 @@
 """Content hashes that decide whether a job's inputs changed: pure functions on plain values,
 a leaf (standard library only), so the ingest, the jobs and the checkpoints share them without
-importing one another.
+importing one another. Which config sections each stage's hash reads is `stage_config`.
 """
 
 from __future__ import annotations
@@ -16,10 +16,6 @@ CHUNK = 1 << 20
 # hashes see for them: the default's, so stores written before they were left out (with the
 # default) keep their fingerprint and store hash.
 INGEST_CONTENT_NEUTRAL: dict[str, Any] = {"workers": 0}
-
-# Config sections that do not change what the SLAM computes: the device name (cuda:0 vs cuda:1),
-# the later stages' settings, and how often it checkpoints.
-SLAM_NEUTRAL_SECTIONS = ("device", "export", "evaluation", "checkpoint")
 
 
 def hash_json(obj: Any) -> str:
@@ -88,33 +84,3 @@ def store_hash(attrs) -> str:
     blob = json.dumps({"content": attrs.get("input_content_hash"), "params": params},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def ingest_config_hash(ingest: dict[str, Any], frames: dict[str, Any] | None) -> str:
-    """The ingest job's config hash (its section and frame range)."""
-    return hash_json({"ingest": ingest_content_settings(ingest), "frames": frames})
-
-
-def slam_config_hash(config: dict[str, Any]) -> str:
-    """What the SLAM's result depends on (a resolved config, model_dump in json mode): the slam
-    stage's skip test uses it. Of the hindsight pass only whether it runs (the SLAM's outputs
-    then go to online/); with it off the hash is what it was before the pass existed."""
-    kept = {k: v for k, v in config.items() if k not in SLAM_NEUTRAL_SECTIONS + ("refine",)}
-    if config.get("refine", {}).get("enabled"):
-        kept["refine"] = {"enabled": True}
-    return hash_json(kept)
-
-
-def refine_config_hash(config: dict[str, Any]) -> str:
-    """What the hindsight pass's result depends on: everything the SLAM's does, and its own
-    section whole."""
-    return hash_json({k: v for k, v in config.items() if k not in SLAM_NEUTRAL_SECTIONS})
-
-
-def checkpoint_config_hash(config: dict[str, Any]) -> str:
-    """`slam_config_hash` less the requested rasterizer (`render.backend`): a checkpoint records
-    the backend that ran, resolved for its device, and is compared on that instead, so `auto`
-    and the backend it resolves to resume each other's checkpoints, and `auto` resolved to
-    another backend on another worker does not."""
-    render = {k: v for k, v in config.get("render", {}).items() if k != "backend"}
-    return slam_config_hash({**config, "render": render})

@@ -87,7 +87,7 @@ def mesh_scores(out_dir: Path, store: FrameStore, true_mesh: Path) -> dict:
 
 def score(out_dir: Path, store_path: Path, gt_dir: Path, cfg, clean_lens: bool) -> dict:
     m = evaluate_sequence(out_dir, cfg, gt_dir, store_path=store_path)
-    export_mesh(out_dir, store_path, cfg)
+    export_mesh(out_dir, store_path, cfg.export, cfg.render)
     with FrameStore(store_path) as store:
         study = mask_study(out_dir, store, gt_dir, cfg)
         mesh = mesh_scores(out_dir, store, gt_dir / "mesh.ply")

@@ -9,7 +9,8 @@ from seqfactory import write_plane_sequence
 from endomd_batch.config import IngestSettings
 from endomd_batch.data.framestore import FrameStore
 from endomd_batch.data.ingest import ingest_sequence
-from endomd_batch.fingerprints import ingest_config_hash, store_hash
+from endomd_batch.fingerprints import store_hash
+from endomd_batch.stage_config import stage_config_hash
 
 SETTINGS = IngestSettings(width_px=60, height_px=48)
 
@@ -40,10 +41,10 @@ def test_stores_written_with_other_thread_counts_hash_alike(tmp_path):
         assert a["ingest_params"]["settings"]["workers"] == workers  # recorded as it ran
         hashes.add((store_hash(a), a["input_fingerprint"]))
     assert len(hashes) == 1
-    ingest = {k: SETTINGS.model_dump(mode="json") | {"workers": k} for k in (0, 4)}
-    assert ingest_config_hash(ingest[0], None) == ingest_config_hash(ingest[4], None)
-    other = SETTINGS.model_dump(mode="json") | {"width_px": 40}
-    assert ingest_config_hash(other, None) != ingest_config_hash(ingest[0], None)
+    ingest = {k: {"ingest": SETTINGS.model_dump(mode="json") | {"workers": k}} for k in (0, 4)}
+    assert stage_config_hash("ingest", ingest[0]) == stage_config_hash("ingest", ingest[4])
+    other = {"ingest": SETTINGS.model_dump(mode="json") | {"width_px": 40}}
+    assert stage_config_hash("ingest", other) != stage_config_hash("ingest", ingest[0])
 
 
 def test_stores_made_before_the_fix_with_the_default_thread_count_stay_valid(tmp_path):

@@ -20,6 +20,7 @@ from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.export.open3d_core import open3d_core
 from endomd_batch.export.settings import ExportSettings
 from endomd_batch.outputs_contract import SequenceOutputs
+from endomd_batch.splat.settings import RenderSettings
 from endomd_batch.splat.static_map import StaticMapRenderer
 
 
@@ -132,14 +133,15 @@ def write_mesh(path: Path, mesh) -> None:
             raise InputError("open3d could not write the mesh", path)
 
 
-def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> MeshResult:
-    """Fuse `out_dir`'s static field at its reliable keyframes into `out_dir/mesh.ply`."""
+def export_mesh(out_dir: Path, store_path: Path, settings: ExportSettings,
+                render: RenderSettings, device: str = "cpu") -> MeshResult:
+    """Fuse `out_dir`'s static field at its reliable keyframes into `out_dir/mesh.ply`; the
+    config sections it reads are those of STAGE_CONFIG_SECTIONS["export"]."""
     from endomd_batch.data.framestore import FrameStore
     from endomd_batch.export.tum import read_tum
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    settings: ExportSettings = cfg.export
     outs = SequenceOutputs(out_dir)
     for path in outs.slam_inputs_of_export:
         if not path.is_file():
@@ -153,7 +155,7 @@ def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> Me
     with FrameStore(store_path) as store:
         K, width, height = store.K, store.width, store.height
     views = render_static_views(outs.static_ply, K, width, height,
-                                [by_frame[f] for f in frames], cfg.render, settings, device)
+                                [by_frame[f] for f in frames], render, settings, device)
     mesh = fuse_tsdf(views, settings)
     mesh, removed = remove_fragments(mesh, settings)
     mesh = canonical_mesh(mesh)

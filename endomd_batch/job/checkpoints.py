@@ -3,8 +3,9 @@
 Each file is a torch.save of tensors and plain values only (the SLAM's state_dict plus a header),
 written atomically and read back with `torch.load(weights_only=True)`, so a checkpoint cannot run
 code. The header ties a checkpoint to its inputs: the frame store's content hash, the hash of
-the configuration that decides the result (`fingerprints.checkpoint_config_hash`: not `device`,
-`export`, `evaluation` or `checkpoint` — a run may resume on another GPU of the cohort's pool)
+the configuration that decides the result (`stage_config.STAGE_CONFIG_SECTIONS["slam
+checkpoint"]`: not `device`, `export`, `evaluation` or `checkpoint` — a run may resume on another
+GPU of the cohort's pool)
 and the rasterizer backend that ran (resolved for the device: `auto` is gsplat on a GPU worker,
 the fused kernel or torch on a CPU one, and they do not round alike, so a resume on another
 backend would not give the run's result). A checkpoint that does not load — truncated, another
@@ -24,8 +25,8 @@ import torch
 from endomd_batch.atomic import write_bytes_atomic
 from endomd_batch.config import EndoMDConfig
 from endomd_batch.faults import fault_point
-from endomd_batch.fingerprints import checkpoint_config_hash
 from endomd_batch.outputs_contract import SequenceOutputs
+from endomd_batch.stage_config import stage_config_hash
 
 # 2: the SLAM loop state as slam/loop_state.py encodes it; 3: every component in the codecs of
 # checkpoint_codec.py (the Gaussian fields with their optimiser's own state_dict and their
@@ -34,7 +35,7 @@ SCHEMA = 3
 
 
 def result_config_hash(cfg: EndoMDConfig) -> str:
-    return checkpoint_config_hash(cfg.model_dump(mode="json"))
+    return stage_config_hash("slam checkpoint", cfg.model_dump(mode="json"))
 
 
 T = TypeVar("T")  # what a checkpoint is restored into (never a str: that is the reason it is not)

@@ -31,7 +31,7 @@ from endomd_batch.export.exr import mask_name, read_exr_channels, write_alpha_ex
 from endomd_batch.export.frames_csv import read_frames_csv
 from endomd_batch.export.tum import read_tum, write_tum
 from endomd_batch.faults import fault_point
-from endomd_batch.fingerprints import hash_files, hash_json, refine_config_hash, store_hash
+from endomd_batch.fingerprints import hash_files, hash_json, store_hash
 from endomd_batch.outputs_contract import SequenceOutputs
 from endomd_batch.refine.depth_trust import DepthUntrusted
 from endomd_batch.refine.evidence import evidence_frame, scene_depth
@@ -41,6 +41,7 @@ from endomd_batch.splat import Camera, GaussianField
 from endomd_batch.splat.ply import read_ply, write_ply
 from endomd_batch.splat.render import resolve_backend
 from endomd_batch.splat.static_map import StaticMapRenderer
+from endomd_batch.stage_config import stage_config_hash
 
 SCHEMA = 1
 MASKS_DONE = "masks.json"  # in refine_work/: the masks phase finished for these inputs
@@ -229,8 +230,8 @@ def run_refine_stage(store_path: Path, out_dir: Path, cfg: EndoMDConfig,
             raise InputError(f"the online outputs hold {len(rows)} frames, the store "
                              f"{len(store)}: rerun the slam stage", online.root)
         reliable = [r.gate for r in rows]
-        tag = hash_json([SCHEMA, store_hash(store.attrs), refine_config_hash(
-            cfg.model_dump(mode="json")), hash_files(online_inputs(online)),
+        tag = hash_json([SCHEMA, store_hash(store.attrs), stage_config_hash(
+            "refine", cfg.model_dump(mode="json")), hash_files(online_inputs(online)),
             resolve_backend(cfg.render, device)])
         _run_masks(store, cfg, outs, poses, reliable, device, tag, progress)
         shape = (store.height, store.width)

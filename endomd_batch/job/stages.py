@@ -24,15 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from endomd_batch.errors import EndoMDError, one_line
-from endomd_batch.fingerprints import (
-    hash_files,
-    hash_json,
-    hash_tree_stat,
-    ingest_config_hash,
-    refine_config_hash,
-    slam_config_hash,
-    store_hash,
-)
+from endomd_batch.fingerprints import hash_files, hash_json, hash_tree_stat, store_hash
 from endomd_batch.job.records import Damage, describe, record, verify
 from endomd_batch.job.spec import JobResult, JobSpec, Progress, Recorded
 from endomd_batch.outputs_contract import (
@@ -44,6 +36,7 @@ from endomd_batch.outputs_contract import (
     SequenceOutputs,
     refine_enabled,
 )
+from endomd_batch.stage_config import stage_config_hash
 
 
 @dataclass(frozen=True)
@@ -139,7 +132,7 @@ def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None)
     keep_coverage_mesh(Path(spec.seq_dir), SequenceOutputs(out).coverage_gt)
     with FrameStore(res.store_path) as store:
         fingerprint = store.attrs.get("input_fingerprint")
-    ch = ingest_config_hash(spec.config["ingest"], spec.frames)
+    ch = stage_config_hash("ingest", spec.config, spec.frames)
     return _Done("unchanged" if res.skipped else "ran", fingerprint, ch, res.n_frames,
                  repair=_repair(damage))
 
@@ -154,8 +147,8 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
     store_path = SequenceOutputs(spec.out_dir).frame_store
     ih = _store_hash(store_path)
     matcher = build_matcher(cfg.matching)
-    ch = matcher_key(matcher)
-    cache = cache_path_for(store_path, ch)
+    ch = stage_config_hash("match", spec.config)  # the matcher's key: it names the cache too
+    cache = cache_path_for(store_path, matcher_key(matcher))
     if _check(recorded, ih, ch, Path(spec.out_dir), [cache], spec.force)[0] \
             and not drop_damaged_cache(cache):
         return _Done("unchanged", ih, ch)
@@ -184,7 +177,7 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
         outs.refine_run.unlink(missing_ok=True)
     slam_dir = outs.online if refine else outs
     ih = _store_hash(outs.frame_store)
-    ch = slam_config_hash(spec.config)
+    ch = stage_config_hash("slam", spec.config)
     required = [slam_dir.root / name for name in SLAM_REQUIRED]
     unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
     if unchanged:
@@ -218,7 +211,7 @@ def _run_refine(spec: JobSpec, device: str, recorded, progress: Progress | None)
     outs = SequenceOutputs(spec.out_dir)
     ih = hash_json([_store_hash(outs.frame_store), hash_files(online_inputs(outs.online)),
                     hash_tree_stat(outs.online.masks)])
-    ch = refine_config_hash(spec.config)
+    ch = stage_config_hash("refine", spec.config)
     required = [outs.root / name for name in SLAM_REQUIRED]
     unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
     if unchanged:
@@ -249,7 +242,7 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
     if refine_enabled(spec.config):
         inputs = inputs + outs.online.slam_inputs_of_export
     ih = hash_json([_store_hash(outs.frame_store), hash_files(inputs)])
-    ch = hash_json({"export": spec.config["export"], "render": spec.config["render"]})
+    ch = stage_config_hash("export", spec.config)
     cfg = _config(spec)
     if not cfg.export.mesh:
         # a mesh of an earlier export with other settings is no output of this one: it would be
@@ -261,10 +254,10 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
     unchanged, damage = _check(recorded, ih, ch, outs.root, [outs.mesh], spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
-    res = export_mesh(outs.root, outs.frame_store, cfg, device)
+    res = export_mesh(outs.root, outs.frame_store, cfg.export, cfg.render, device)
     note = f"mesh: {res.n_views} views, {res.n_triangles} triangles"
     if refine_enabled(spec.config) and outs.online.is_sequence_output():
-        online = export_mesh(outs.online.root, outs.frame_store, cfg, device)
+        online = export_mesh(outs.online.root, outs.frame_store, cfg.export, cfg.render, device)
         note += f"; online mesh: {online.n_triangles} triangles"
     return _Done("ran", ih, ch, note=note, repair=_repair(damage))
 
@@ -277,7 +270,7 @@ def _run_coverage(spec: JobSpec, device: str, recorded, progress: Progress | Non
     ih = hash_json([_store_hash(outs.frame_store),
                     hash_files([outs.mesh, outs.trajectory, outs.frames_csv]),
                     hash_tree_stat(outs.masks)])
-    ch = hash_json({"coverage": spec.config["coverage"]})
+    ch = stage_config_hash("coverage", spec.config)
     cfg = _config(spec)
     if not (cfg.coverage.enabled and cfg.export.mesh):
         # outputs of an earlier run with other settings are no outputs of this one
@@ -309,7 +302,7 @@ def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | Non
         inputs += outs.online.slam_inputs_of_export + [outs.online.mesh]
         trees.append(hash_tree_stat(outs.online.masks))
     ih = hash_json([hash_files(inputs), *trees])
-    ch = hash_json({k: v for k, v in spec.config.items() if k != "device"})
+    ch = stage_config_hash("evaluate", spec.config)
     unchanged, damage = _check(recorded, ih, ch, outs.root, [outs.metrics], spec.force)
     if unchanged:
         return _Done("unchanged", ih, ch)
