@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from endomd_batch.errors import EndoMDError, one_line
-from endomd_batch.fingerprints import hash_files, hash_json, hash_tree_stat, store_hash
-from endomd_batch.job.records import Damage, describe, record, verify
+from endomd_batch.fingerprints import hash_files, hash_json, hash_tree_stat
+from endomd_batch.job.records import record, verify
+from endomd_batch.job.skip import StageDone, repair_note, skip_test, store_hash_of
 from endomd_batch.job.spec import JobResult, JobSpec, Progress, Recorded
 from endomd_batch.outputs_contract import (
     COVERAGE_GT_NAME,
@@ -39,16 +39,6 @@ from endomd_batch.outputs_contract import (
 from endomd_batch.stage_config import stage_config_hash
 
 
-@dataclass(frozen=True)
-class _Done:
-    outcome: str
-    input_hash: str | None
-    config_hash: str | None
-    n_frames: int | None = None
-    note: str | None = None
-    repair: str | None = None
-
-
 def _config(spec: JobSpec, device: str | None = None):
     from endomd_batch.config import EndoMDConfig
 
@@ -56,34 +46,6 @@ def _config(spec: JobSpec, device: str | None = None):
     if device is not None:
         cfg.device = device
     return cfg
-
-
-def _check(recorded: Recorded, ih: str, ch: str, out: Path, required: list[Path],
-           force: bool) -> tuple[bool, list[Damage]]:
-    """(unchanged, damage): unchanged when the hashes equal the last success's, the required
-    outputs exist and every recorded one is as recorded; `damage` lists the recorded files that
-    are missing or differ, also when the job reruns anyway (new inputs or config), so the note
-    says so; nothing is checked for a forced job."""
-    if force:
-        return False, []
-    damage = verify(out, recorded.outputs)
-    if (recorded.input_hash, recorded.config_hash) != (ih, ch):
-        return False, damage
-    known = {r.path for r in recorded.outputs}
-    damage += [Damage(p.relative_to(out).as_posix(), "missing") for p in required
-               if not p.is_file() and p.relative_to(out).as_posix() not in known]
-    return not damage, damage
-
-
-def _repair(damage: list[Damage]) -> str | None:
-    return f"redone: {describe(damage)}" if damage else None
-
-
-def _store_hash(store_path: Path) -> str:
-    from endomd_batch.data.framestore import FrameStore
-
-    with FrameStore(store_path) as store:
-        return store_hash(store.attrs)
 
 
 def drop_damaged_cache(path: Path) -> bool:
@@ -112,7 +74,7 @@ def _cache_path(cfg, store_path: Path) -> Path:
     return cache_path_for(store_path, matcher_key(build_matcher(cfg.matching)))
 
 
-def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None) -> StageDone:
     from endomd_batch.data.coverage_gt import keep_coverage_mesh
     from endomd_batch.data.framestore import FrameStore
     from endomd_batch.data.ingest import FrameRange, ingest_sequence
@@ -133,11 +95,11 @@ def _run_ingest(spec: JobSpec, device: str, recorded, progress: Progress | None)
     with FrameStore(res.store_path) as store:
         fingerprint = store.attrs.get("input_fingerprint")
     ch = stage_config_hash("ingest", spec.config, spec.frames)
-    return _Done("unchanged" if res.skipped else "ran", fingerprint, ch, res.n_frames,
-                 repair=_repair(damage))
+    return StageDone("unchanged" if res.skipped else "ran", fingerprint, ch, res.n_frames,
+                     repair=repair_note(damage))
 
 
-def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) -> StageDone:
     from endomd_batch.data.framestore import FrameStore
     from endomd_batch.matching.base import MatchImage, matcher_key
     from endomd_batch.matching.cache import CachedMatcher, cache_path_for
@@ -145,13 +107,13 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
 
     cfg = _config(spec, device)
     store_path = SequenceOutputs(spec.out_dir).frame_store
-    ih = _store_hash(store_path)
+    ih = store_hash_of(store_path)
     matcher = build_matcher(cfg.matching)
     ch = stage_config_hash("match", spec.config)  # the matcher's key: it names the cache too
     cache = cache_path_for(store_path, matcher_key(matcher))
-    if _check(recorded, ih, ch, Path(spec.out_dir), [cache], spec.force)[0] \
+    if skip_test(recorded, ih, ch, Path(spec.out_dir), [cache], spec.force)[0] \
             and not drop_damaged_cache(cache):
-        return _Done("unchanged", ih, ch)
+        return StageDone("unchanged", ih, ch)
     drop_damaged_cache(cache)
     with FrameStore(store_path) as store:
         cached = CachedMatcher.open(matcher, store_path, ih)
@@ -163,10 +125,10 @@ def _run_match(spec: JobSpec, device: str, recorded, progress: Progress | None) 
         finally:
             cached.close()
         n = len(store)
-    return _Done("ran", ih, ch, n, f"{cached.computed_descriptors} descriptors computed")
+    return StageDone("ran", ih, ch, n, f"{cached.computed_descriptors} descriptors computed")
 
 
-def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -> StageDone:
     from endomd_batch.job.slam_stage import run_slam_stage
 
     outs = SequenceOutputs(spec.out_dir)
@@ -176,12 +138,12 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
         shutil.rmtree(outs.refine_work, ignore_errors=True)
         outs.refine_run.unlink(missing_ok=True)
     slam_dir = outs.online if refine else outs
-    ih = _store_hash(outs.frame_store)
+    ih = store_hash_of(outs.frame_store)
     ch = stage_config_hash("slam", spec.config)
     required = [slam_dir.root / name for name in SLAM_REQUIRED]
-    unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
+    unchanged, damage = skip_test(recorded, ih, ch, outs.root, required, spec.force)
     if unchanged:
-        return _Done("unchanged", ih, ch)
+        return StageDone("unchanged", ih, ch)
     cfg = _config(spec, device)
     drop_damaged_cache(_cache_path(cfg, outs.frame_store))
     # a rerun after an interruption, or of a finished run whose outputs were damaged, continues
@@ -194,28 +156,28 @@ def _run_slam(spec: JobSpec, device: str, recorded, progress: Progress | None) -
                          transient_intact=not transient_damaged)
     resumed = "" if res.resumed_from is None else f"resumed after frame {res.resumed_from}; "
     skipped = "".join(f"; {n}" for n in res.notes)  # checkpoints that could not be used
-    return _Done("ran", ih, ch, res.n_frames,
-                 f"{resumed}{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
-                 f"{res.matcher_pairs_computed} pairs matched in the SLAM{skipped}",
-                 _repair(damage))
+    return StageDone("ran", ih, ch, res.n_frames,
+                     f"{resumed}{res.n_keyframes} keyframes, {res.n_static} Gaussians, "
+                     f"{res.matcher_pairs_computed} pairs matched in the SLAM{skipped}",
+                     repair_note(damage))
 
 
-def _run_refine(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+def _run_refine(spec: JobSpec, device: str, recorded, progress: Progress | None) -> StageDone:
     """The hindsight pass; when it fails the online outputs are exported in its place (copied
     to the usual names) and the failure is noted, so the job's later stages still run and
     nothing is lost. A failed pass is retried by the next run (its config hash is not kept)."""
     from endomd_batch.job.refine_stage import online_inputs, publish_online, run_refine_stage
 
     if not refine_enabled(spec.config):
-        return _Done("ran", None, None, note="refine disabled (refine.enabled: false)")
+        return StageDone("ran", None, None, note="refine disabled (refine.enabled: false)")
     outs = SequenceOutputs(spec.out_dir)
-    ih = hash_json([_store_hash(outs.frame_store), hash_files(online_inputs(outs.online)),
+    ih = hash_json([store_hash_of(outs.frame_store), hash_files(online_inputs(outs.online)),
                     hash_tree_stat(outs.online.masks)])
     ch = stage_config_hash("refine", spec.config)
     required = [outs.root / name for name in SLAM_REQUIRED]
-    unchanged, damage = _check(recorded, ih, ch, outs.root, required, spec.force)
+    unchanged, damage = skip_test(recorded, ih, ch, outs.root, required, spec.force)
     if unchanged:
-        return _Done("unchanged", ih, ch)
+        return StageDone("unchanged", ih, ch)
     cfg = _config(spec, device)
     try:
         res = run_refine_stage(outs.frame_store, outs.root, cfg, resume=not spec.force,
@@ -224,24 +186,24 @@ def _run_refine(spec: JobSpec, device: str, recorded, progress: Progress | None)
     except Exception as exc:
         reason = describe_error(exc, spec.out_dir)
         publish_online(outs, reason)
-        return _Done("fallback", ih, None, note=f"refine failed ({reason}); the online outputs "
-                     "are exported instead", repair=_repair(damage))
+        return StageDone("fallback", ih, None, note=f"refine failed ({reason}); the online "
+                         "outputs are exported instead", repair=repair_note(damage))
     st = res.stats
     resumed = "" if res.resumed_from is None else f"resumed at step {res.resumed_from}; "
-    return _Done("ran", ih, ch, res.n_frames,
-                 f"{resumed}{st['pruned_unsupported']} unsupported Gaussians pruned, "
-                 f"{st['poses_refined']} poses refined, {res.n_static} Gaussians",
-                 _repair(damage))
+    return StageDone("ran", ih, ch, res.n_frames,
+                     f"{resumed}{st['pruned_unsupported']} unsupported Gaussians pruned, "
+                     f"{st['poses_refined']} poses refined, {res.n_static} Gaussians",
+                     repair_note(damage))
 
 
-def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None) -> StageDone:
     from endomd_batch.export.mesh import export_mesh
 
     outs = SequenceOutputs(spec.out_dir)
     inputs = outs.slam_inputs_of_export
     if refine_enabled(spec.config):
         inputs = inputs + outs.online.slam_inputs_of_export
-    ih = hash_json([_store_hash(outs.frame_store), hash_files(inputs)])
+    ih = hash_json([store_hash_of(outs.frame_store), hash_files(inputs)])
     ch = stage_config_hash("export", spec.config)
     cfg = _config(spec)
     if not cfg.export.mesh:
@@ -249,25 +211,25 @@ def _run_export(spec: JobSpec, device: str, recorded, progress: Progress | None)
         # recorded as this job's, evaluated and shown in the report
         stale = outs.mesh.is_file()
         outs.mesh.unlink(missing_ok=True)
-        return _Done("ran", ih, ch, note="mesh export disabled (export.mesh: false)"
-                     + ("; removed the mesh.ply of an earlier export" if stale else ""))
-    unchanged, damage = _check(recorded, ih, ch, outs.root, [outs.mesh], spec.force)
+        return StageDone("ran", ih, ch, note="mesh export disabled (export.mesh: false)"
+                         + ("; removed the mesh.ply of an earlier export" if stale else ""))
+    unchanged, damage = skip_test(recorded, ih, ch, outs.root, [outs.mesh], spec.force)
     if unchanged:
-        return _Done("unchanged", ih, ch)
+        return StageDone("unchanged", ih, ch)
     res = export_mesh(outs.root, outs.frame_store, cfg.export, cfg.render, device)
     note = f"mesh: {res.n_views} views, {res.n_triangles} triangles"
     if refine_enabled(spec.config) and outs.online.is_sequence_output():
         online = export_mesh(outs.online.root, outs.frame_store, cfg.export, cfg.render, device)
         note += f"; online mesh: {online.n_triangles} triangles"
-    return _Done("ran", ih, ch, note=note, repair=_repair(damage))
+    return StageDone("ran", ih, ch, note=note, repair=repair_note(damage))
 
 
-def _run_coverage(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+def _run_coverage(spec: JobSpec, device: str, recorded, progress: Progress | None) -> StageDone:
     from endomd_batch.coverage.compute import compute_coverage
 
     outs = SequenceOutputs(spec.out_dir)
     files = [outs.coverage_json, outs.coverage_ply, outs.coverage_obj, outs.coverage_map]
-    ih = hash_json([_store_hash(outs.frame_store),
+    ih = hash_json([store_hash_of(outs.frame_store),
                     hash_files([outs.mesh, outs.trajectory, outs.frames_csv]),
                     hash_tree_stat(outs.masks)])
     ch = stage_config_hash("coverage", spec.config)
@@ -279,17 +241,18 @@ def _run_coverage(spec: JobSpec, device: str, recorded, progress: Progress | Non
             p.unlink()
         why = ("disabled (coverage.enabled: false)" if not cfg.coverage.enabled
                else "no mesh.ply to ray-cast (export.mesh: false)")
-        return _Done("ran", ih, ch, note=f"coverage {why}"
-                     + ("; removed the coverage files of an earlier run" if stale else ""))
-    unchanged, damage = _check(recorded, ih, ch, outs.root, files, spec.force)
+        return StageDone("ran", ih, ch, note=f"coverage {why}"
+                         + ("; removed the coverage files of an earlier run" if stale else ""))
+    unchanged, damage = skip_test(recorded, ih, ch, outs.root, files, spec.force)
     if unchanged:
-        return _Done("unchanged", ih, ch)
+        return StageDone("unchanged", ih, ch)
     res = compute_coverage(outs.root, outs.frame_store, cfg.coverage)
-    return _Done("ran", ih, ch, note=f"coverage {res.fraction:.1%} of {res.explored_length_mm:.0f}"
-                 f" mm explored, {res.n_holes} blind spots", repair=_repair(damage))
+    return StageDone("ran", ih, ch, note=f"coverage {res.fraction:.1%} of "
+                     f"{res.explored_length_mm:.0f} mm explored, {res.n_holes} blind spots",
+                     repair=repair_note(damage))
 
 
-def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> _Done:
+def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | None) -> StageDone:
     from endomd_batch.evaluate.sequence import evaluate_sequence
 
     outs = SequenceOutputs(spec.out_dir)
@@ -303,13 +266,13 @@ def _run_evaluate(spec: JobSpec, device: str, recorded, progress: Progress | Non
         trees.append(hash_tree_stat(outs.online.masks))
     ih = hash_json([hash_files(inputs), *trees])
     ch = stage_config_hash("evaluate", spec.config)
-    unchanged, damage = _check(recorded, ih, ch, outs.root, [outs.metrics], spec.force)
+    unchanged, damage = skip_test(recorded, ih, ch, outs.root, [outs.metrics], spec.force)
     if unchanged:
-        return _Done("unchanged", ih, ch)
+        return StageDone("unchanged", ih, ch)
     evaluate_sequence(outs.root, _config(spec), gt)
     if online:  # the same figures for the online result, beside it
         evaluate_sequence(outs.online.root, _config(spec), gt, store_path=outs.frame_store)
-    return _Done("ran", ih, ch, repair=_repair(damage))
+    return StageDone("ran", ih, ch, repair=repair_note(damage))
 
 
 _RUNNERS = {"ingest": _run_ingest, "match": _run_match, "slam": _run_slam,

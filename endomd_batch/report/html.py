@@ -18,11 +18,7 @@ from endomd_batch.errors import EndoMDError, InputError
 from endomd_batch.evaluate.plots import sequence_plots
 from endomd_batch.evaluate.sequence import run_config
 from endomd_batch.evaluate.summary import (
-    COLUMNS,
-    TABLE1,
-    ablation_groups,
     is_ablation,
-    mean_std,
     read_metrics,
     sequence_dirs,
     summary_rows,
@@ -36,9 +32,10 @@ from endomd_batch.outputs_contract import (
     SequenceOutputs,
 )
 from endomd_batch.report.assets import PLOTLY_JS, write_plotly_js
+from endomd_batch.report.cohort_table import ablation_table, cohort_table
 from endomd_batch.report.coverage import coverage_section
 from endomd_batch.report.failures import SequenceState, ledger_states
-from endomd_batch.report.refine import refine_cell, refine_section
+from endomd_batch.report.refine import refine_section
 from endomd_batch.report.thumbnails import VIEWS, write_thumbnails
 
 __all__ = ["REPORT_DIR", "sequence_page", "write_report"]
@@ -69,66 +66,6 @@ def _page(title: str, body: str, script: str | None = None) -> str:
             f'<meta name="viewport" content="width=device-width, initial-scale=1">'
             f'<title>{html.escape(title)}</title><style>{CSS}</style>{head}</head>'
             f'<body>\n{body}\n</body></html>\n')
-
-
-def _num(x: float | None, decimals: int) -> str:
-    return '<span class="na">n/a</span>' if x is None else f"{x:.{decimals}f}"
-
-
-def _thumbs_cell(sid: str, state: SequenceState | None, has_thumbs: bool) -> str:
-    """Three thumbnails linking to the page; a failure's error instead (or, when an earlier
-    run's outputs are still there, under them)."""
-    why = (f'<div class="error">{html.escape(state.message)}</div>'
-           if state is not None and (state.failed or not has_thumbs) else "")
-    if has_thumbs:
-        imgs = "".join(f'<img src="{sid}/thumb_{v}.png" alt="{sid}: mesh, {v} view" '
-                       f'title="{v} view">' for v in VIEWS)
-        return f'<td class="thumbs"><a href="{sid}/index.html">{imgs}</a>{why}</td>'
-    return f'<td class="error">{why or "no mesh.ply"}</td>'
-
-
-def _cohort_table(rows: list[dict], states: dict[str, SequenceState],
-                  thumbs: set[str], output_root: Path) -> str:
-    cols = [c for c in COLUMNS if c[0] in TABLE1] + [c for c in COLUMNS if c[0] not in TABLE1]
-    head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h, _ in cols)
-    out = ['<div class="scroll"><table><tr><th>Sequence</th><th>mesh (side / top / end)</th>'
-           f"<th>memory</th><th>decomp.</th><th>hindsight pass</th>{head}</tr>"]
-    for r in rows:
-        sid = html.escape(r["sequence"])
-        st = states.get(r["sequence"])
-        flags = "".join(f"<td>{'✓' if r[k] else ''}</td>" for k in ("memory", "decomposition"))
-        cells = "".join(f"<td>{_num(r[n], d)}</td>" for n, _, _, d in cols)
-        cls = ' class="failed"' if st is not None and st.failed else ""
-        out.append(f'<tr{cls}><td><a href="{sid}/index.html">{sid}</a></td>'
-                   f"{_thumbs_cell(sid, st, r['sequence'] in thumbs)}"
-                   f"{flags}{refine_cell(output_root / r['sequence'])}{cells}</tr>")
-    evaluated = {r["sequence"] for r in rows}
-    for seq, st in sorted(states.items()):
-        if seq in evaluated:
-            continue
-        label = "FAILED" if st.failed else "not evaluated"
-        out.append(f'<tr class="failed"><td>{html.escape(seq)}</td><td class="error" '
-                   f'colspan="{len(cols) + 4}"><b>{label}</b> — {html.escape(st.message)}</td>'
-                   f"</tr>")
-    for label, k in (("mean", 0), ("std", 1)):
-        cells = "".join(f"<td>{_num(mean_std([r[n] for r in rows])[k], d)}</td>"
-                        for n, _, _, d in cols)
-        out.append(f'<tr class="stat"><td>{label}</td>{"<td></td>" * 4}{cells}</tr>')
-    out.append("</table></div>")
-    return "\n".join(out)
-
-
-def _ablation_table(rows: list[dict]) -> str:
-    cols = [c for c in COLUMNS if c[0] in TABLE1]
-    head = "".join(f"<th>{html.escape(h)}</th>" for _, _, h, _ in cols)
-    out = [f"<table><tr><th>Memory</th><th>Decomposition</th><th>n</th>{head}</tr>"]
-    for (mem, dec), rs in ablation_groups(rows).items():
-        cells = "".join(f"<td>{_num(mean_std([r[n] for r in rs])[0], d)}</td>"
-                        for n, _, _, d in cols)
-        out.append(f"<tr><td>{'✓' if mem else ''}</td><td>{'✓' if dec else ''}</td>"
-                   f"<td>{len(rs)}</td>{cells}</tr>")
-    out.append("</table>")
-    return "\n".join(out)
 
 
 def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
@@ -354,7 +291,7 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
             + (f'<p class="error">The job ledger could not be read: {html.escape(ledger_problem)}'
                "</p>" if ledger_problem else "")
             + "<h2>Results (the paper's Table 1 columns first)</h2>"
-            + _cohort_table(rows, states, thumbs, output_root)
+            + cohort_table(rows, states, thumbs, output_root)
             + '<p class="note">Thumbnails: mesh.ply from three fixed views along its principal '
             "axes (side: across its length; top; end: down its length), ray-cast on the CPU; "
             "a failed sequence shows its error from the job ledger. "
@@ -364,7 +301,7 @@ def write_report(output_root: Path, make_plots: bool = True) -> Path:
             "available (the reason is in the sequence's metrics). "
             + (f'<a href="{SUMMARY_NAME}">{SUMMARY_NAME}</a>' if dirs else "") + "</p>")
     if rows and is_ablation(rows):
-        body += "<h2>Ablation (the paper's Table 2 layout)</h2>" + _ablation_table(rows)
+        body += "<h2>Ablation (the paper's Table 2 layout)</h2>" + ablation_table(rows)
     index = report / "index.html"
     write_text_atomic(index, _page(f"{output_root.name} — endomd-batch report", body))
     return index
