@@ -16,9 +16,11 @@ import numpy as np
 
 from endomd_batch.atomic import atomic_path
 from endomd_batch.errors import InputError
+from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.export.open3d_core import open3d_core
 from endomd_batch.export.settings import ExportSettings
 from endomd_batch.outputs_contract import SequenceOutputs
+from endomd_batch.splat.settings import RenderSettings
 from endomd_batch.splat.static_map import StaticMapRenderer
 
 
@@ -40,10 +42,10 @@ class MeshResult:
     seconds: float
 
 
-def reliable_keyframes(rows: list[dict[str, str]], max_views: int) -> list[int]:
+def reliable_keyframes(rows: list[FrameRow], max_views: int) -> list[int]:
     """Original frame indices of the keyframes with an open gate (frames.csv rows), at most
     `max_views` of them, evenly spaced."""
-    frames = [int(r["frame"]) for r in rows if r.get("keyframe") == "1" and r.get("gate") == "1"]
+    frames = [r.frame for r in rows if r.keyframe and r.gate]
     if len(frames) > max_views:
         pick = np.linspace(0, len(frames) - 1, max_views).round().astype(int)
         frames = [frames[i] for i in pick]
@@ -131,15 +133,15 @@ def write_mesh(path: Path, mesh) -> None:
             raise InputError("open3d could not write the mesh", path)
 
 
-def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> MeshResult:
-    """Fuse `out_dir`'s static field at its reliable keyframes into `out_dir/mesh.ply`."""
+def export_mesh(out_dir: Path, store_path: Path, settings: ExportSettings,
+                render: RenderSettings, device: str = "cpu") -> MeshResult:
+    """Fuse `out_dir`'s static field at its reliable keyframes into `out_dir/mesh.ply`; the
+    config sections it reads are those of STAGE_CONFIG_SECTIONS["export"]."""
     from endomd_batch.data.framestore import FrameStore
-    from endomd_batch.export.frames_csv import read_frames_csv
     from endomd_batch.export.tum import read_tum
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    settings: ExportSettings = cfg.export
     outs = SequenceOutputs(out_dir)
     for path in outs.slam_inputs_of_export:
         if not path.is_file():
@@ -153,7 +155,7 @@ def export_mesh(out_dir: Path, store_path: Path, cfg, device: str = "cpu") -> Me
     with FrameStore(store_path) as store:
         K, width, height = store.K, store.width, store.height
     views = render_static_views(outs.static_ply, K, width, height,
-                                [by_frame[f] for f in frames], cfg.render, settings, device)
+                                [by_frame[f] for f in frames], render, settings, device)
     mesh = fuse_tsdf(views, settings)
     mesh, removed = remove_fragments(mesh, settings)
     mesh = canonical_mesh(mesh)
