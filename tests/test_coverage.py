@@ -192,3 +192,27 @@ def test_coverage_settings_leave_the_slam_and_refine_hashes_alone():
     without = {k: v for k, v in base.items() if k != "coverage"}
     for h in (slam_config_hash, refine_config_hash, checkpoint_config_hash):
         assert h(base) == h(other) == h(without), h.__name__
+
+
+def test_a_cell_is_observed_when_half_of_it_was_seen():
+    """One point in a cell does not make it seen (subcells 3: five of its nine parts must be);
+    with subcells 1 it does."""
+    scene = tube_scene(60.0)
+    poses = forward_poses(np.arange(0.0, 40.0, 0.5))
+    line = centreline_from_poses(poses, 6.0, pad_mm=5.0)
+    grid = build_tube(scene, line, 0.0, 39.5, 1.0, 72)
+    row, col = 20, 18  # s = 20.5 mm, clock 90–95°
+    s0, a0 = grid.s[row] - 0.5, grid.angle_deg[col] - 2.5
+
+    def wall(s, a):  # clock angle a (deg) → world point on the wall (up = −y, right = +x)
+        t = np.radians(a)
+        return np.array([RADIUS * np.sin(t), -RADIUS * np.cos(t), s])
+
+    one = [FrameRays(np.eye(4), wall(s0 + 0.5, a0 + 2.5)[None, :], np.zeros((0, 3)))]
+    assert observed_cells(scene, grid, line, one, 0.3, subcells=1)[row, col]
+    assert not observed_cells(scene, grid, line, one, 0.3, subcells=3)[row, col]
+    parts = [wall(s0 + (i + 0.5) / 3, a0 + (j + 0.5) * 5 / 3) for i in range(3) for j in range(3)]
+    five = [FrameRays(np.eye(4), np.array(parts[:5]), np.zeros((0, 3)))]
+    four = [FrameRays(np.eye(4), np.array(parts[:4]), np.zeros((0, 3)))]
+    assert observed_cells(scene, grid, line, five, 0.3, subcells=3)[row, col]
+    assert not observed_cells(scene, grid, line, four, 0.3, subcells=3)[row, col]

@@ -172,7 +172,7 @@ def compute_coverage(out_dir: Path, store_path: Path, settings: CoverageSettings
         # streamed: one frame's depth and mask in memory at a time
         observed = observed_cells(scene, grid, line,
                                   _views(outs, store, rows, by_frame, settings, source),
-                                  settings.wall_band)
+                                  settings.wall_band, settings.subcells)
     labels, holes = find_holes(~observed, grid.area, grid.s, grid.angle_deg,
                                settings.min_hole_mm2)
     doc = _document(grid, line, observed, labels, holes, s_cam, frames, n_views)

@@ -55,14 +55,16 @@ def store_rays(cam: np.ndarray, flat: np.ndarray, usable: np.ndarray,
 
 
 def observed_cells(scene, grid: TubeGrid, line: Centreline, views: Iterable[FrameRays],
-                   wall_band: float) -> np.ndarray:
-    """(S, A) bool: cells where a usable primary ray of some view met the wall — its measured
-    point, or else its first hit on the mesh in `scene` — at a distance from the centreline
-    within `wall_band` × the cell's radius (a floater inside the lumen, a spurious depth near
-    the lens or the far side of an overhang is not the wall the cell stands for)."""
+                   wall_band: float, subcells: int = 1) -> np.ndarray:
+    """(S, A) bool: cells where usable primary rays of the views met the wall — a ray's
+    measured point, or else its first hit on the mesh in `scene` — at a distance from the
+    centreline within `wall_band` × the cell's radius (a floater inside the lumen, a spurious
+    depth near the lens or the far side of an overhang is not the wall the cell stands for), in
+    at least half of the cell's `subcells` × `subcells` parts (1: anywhere in the cell)."""
     import open3d as o3d
 
-    obs = np.zeros(grid.radius.shape, bool)
+    k = int(subcells)
+    seen = np.zeros((grid.radius.shape[0] * k, grid.radius.shape[1] * k), bool)
     for view in views:
         pts = [view.points]
         if len(view.rays):
@@ -81,5 +83,9 @@ def observed_cells(scene, grid: TubeGrid, line: Centreline, views: Iterable[Fram
         row, col, inside = grid.cell_of(s, angle)
         r = grid.radius[row, col]
         ok = inside & (np.abs(rho - r) <= wall_band * r)
-        obs[row[ok], col[ok]] = True
-    return obs
+        # the part of the cell: the offset from the cell's start, in parts of the cell
+        fr = np.clip(((s - grid.s[0]) / grid.cell_mm + 0.5 - row) * k, 0, k - 1).astype(np.int64)
+        fc = np.clip((angle / grid.cell_deg - col) * k, 0, k - 1).astype(np.int64)
+        seen[row[ok] * k + fr[ok], col[ok] * k + fc[ok]] = True
+    parts = seen.reshape(grid.radius.shape[0], k, grid.radius.shape[1], k).sum(axis=(1, 3))
+    return parts * 2 >= k * k

@@ -38,6 +38,10 @@ class CoverageSettings(Section):
         description="A reconstructed triangle is wall of its cell when its distance from the "
         "centreline is within this fraction of the cell's wall radius (floaters and the far "
         "side of an overhang are not).")
+    subcells: int = Field(
+        3, ge=1, le=8, description="A cell is observed when rays met the wall in at least half "
+        "of its subcells × subcells parts (as the ground truth asks half of a cell's area): one "
+        "ray past a fold's crest does not make the cell behind it seen.")
     min_hole_mm2: float = Field(
         2.0, ge=0.0, description="Blind spots smaller than this are not listed as holes.")
 
