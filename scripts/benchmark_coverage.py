@@ -34,7 +34,11 @@ sys.path.insert(0, str(ROOT))
 
 from endomd_batch.coverage.compute import compute_coverage  # noqa: E402
 from endomd_batch.data.framestore import FrameStore  # noqa: E402
-from endomd_batch.evaluate.coverage import grid_arrays, truth_on_grid  # noqa: E402
+from endomd_batch.evaluate.coverage import (  # noqa: E402
+    coverage_metrics,
+    grid_arrays,
+    truth_on_grid,
+)
 from endomd_batch.evaluate.sequence import run_config  # noqa: E402
 
 START_MM = 15.0
@@ -54,15 +58,11 @@ def kinds(frames: int) -> list[tuple[str, dict]]:
     ]
 
 
-def seen_blind(out: Path, gt: Path) -> float | None:
+def seen_blind(out: Path, gt: Path, map_from_world: np.ndarray) -> float | None:
     """Share of the true blind cells past the first START_MM that the tool calls seen."""
     doc = json.loads((out / "coverage.json").read_text())
-    metrics = json.loads((out / "metrics.json").read_text())
-    align = np.asarray(metrics["trajectory"]["alignment_gt_from_est"])
-    with FrameStore(out / "frames.h5") as store:
-        p0 = store.poses_gt[0]
     observed, _, _, s = grid_arrays(doc)
-    true_area, true_seen, _ = truth_on_grid(doc, gt, np.linalg.inv(p0 @ align))
+    true_area, true_seen, _ = truth_on_grid(doc, gt, map_from_world)
     blind = (true_area > 0) & (true_seen < 0.5 * true_area) & (s[:, None] > s[0] + START_MM)
     return float(observed[blind].mean()) if blind.any() else None
 
@@ -72,6 +72,8 @@ def main() -> int:
     ap.add_argument("--seeds", default="410,411,412,413")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--work", type=Path, default=ROOT / "outputs" / "benchmark_coverage")
+    ap.add_argument("--table-only", action="store_true",
+                    help="do not run process (the outputs are there): recompute and compare")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     work = args.work.resolve()
@@ -83,13 +85,17 @@ def main() -> int:
                 "synthesize": entries, "sequences": [{"id": e["id"]} for e in entries]}
     work.mkdir(parents=True, exist_ok=True)
     (work / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
-    t0 = time.perf_counter()
-    env = dict(os.environ, COLUMNS="200")
-    res = subprocess.run([sys.executable, "-m", "endomd_batch", "process",
-                          str(work / "manifest.yaml")], capture_output=True, text=True, env=env)
-    print(f"process: rc {res.returncode} in {time.perf_counter() - t0:.0f} s")
-    if res.returncode != 0:
-        print(res.stdout[-3000:], res.stderr[-3000:])
+    rc = 0
+    if not args.table_only:
+        t0 = time.perf_counter()
+        env = dict(os.environ, COLUMNS="200")
+        res = subprocess.run([sys.executable, "-m", "endomd_batch", "process",
+                              str(work / "manifest.yaml")], capture_output=True, text=True,
+                             env=env)
+        rc = res.returncode
+        print(f"process: rc {rc} in {time.perf_counter() - t0:.0f} s")
+        if rc != 0:
+            print(res.stdout[-3000:], res.stderr[-3000:])
     head = (f"{'sequence':<16}{'explored':>9}{'fraction':>9}{'true':>7}{'error':>8}{'IoU':>6}"
             f"{'holes':>7}{'found':>6}{'recall':>7}{'false/100mm':>12}{'seen-blind':>11}"
             f"{'cov s':>7}{'cov/slam':>9}")
@@ -97,26 +103,31 @@ def main() -> int:
     print("-" * len(head))
     for e in entries:
         out = work / "out" / e["id"]
+        gt = work / "data" / "groundtruth" / e["id"] / "coverage_clear_mesh.obj"
         try:
-            m = json.loads((out / "metrics.json").read_text())["coverage"]
-            v = m["vs_clear_lens"]
+            metrics = json.loads((out / "metrics.json").read_text())
             slam_s = json.loads((out / "online" / "slam_run.json").read_text())["seconds"]
-        except (OSError, KeyError, ValueError) as exc:
+            align = np.asarray(metrics["trajectory"]["alignment_gt_from_est"])
+        except (OSError, KeyError, ValueError, TypeError) as exc:
             print(f"{e['id']:<16} unavailable ({exc})")
             continue
-        # the stage again, timed here (its outputs carry no run time; same inputs, same bytes)
+        # the stage again, timed here (its outputs carry no run time; same inputs, same bytes),
+        # and its comparison with the truth, so a changed coverage code needs no SLAM rerun
         t1 = time.perf_counter()
         compute_coverage(out, out / "frames.h5", run_config(out).coverage)
         cov_s = time.perf_counter() - t1
-        sb = seen_blind(out, work / "data" / "groundtruth" / e["id"] / "coverage_clear_mesh.obj")
+        with FrameStore(out / "frames.h5") as store:
+            map_from_world = np.linalg.inv(store.poses_gt[0] @ align)
+        m = coverage_metrics(out / "coverage.json", [("clear_lens", gt)], map_from_world)
+        v = m["vs_clear_lens"]
+        sb = seen_blind(out, gt, map_from_world)
         recall = "n/a" if v["hole_recall"] is None else f"{v['hole_recall']:.2f}"
-        ratio = f"{cov_s / slam_s:.3f}" if slam_s else "n/a"
         print(f"{e['id']:<16}{m['explored_length_mm']:>9.1f}{m['fraction']:>9.3f}"
               f"{v['fraction_true']:>7.3f}{v['fraction_error']:>+8.3f}{v['blind_iou']:>6.2f}"
               f"{v['true_holes']:>7d}{v['holes_found']:>6d}{recall:>7}"
               f"{v['false_holes_per_100mm']:>12.2f}"
-              f"{'n/a' if sb is None else f'{sb:.3f}':>11}{cov_s:>7.1f}{ratio:>9}")
-    return 0 if res.returncode == 0 else 1
+              f"{'n/a' if sb is None else f'{sb:.3f}':>11}{cov_s:>7.1f}{cov_s / slam_s:>9.3f}")
+    return 0 if rc == 0 else 1
 
 
 if __name__ == "__main__":
