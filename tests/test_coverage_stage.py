@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import sqlite3
 import subprocess
 import sys
@@ -143,3 +144,25 @@ def test_export_command_rebuilds_the_coverage_from_the_new_mesh(run):
     # the tube's radii now come from the coarser mesh
     tube = read_coverage_ply(outs.coverage_ply)[0]
     assert tube.shape == tube_before.shape and not np.allclose(tube, tube_before, atol=1e-4)
+
+
+def test_frames_with_a_closed_gate_observe_nothing(run, tmp_path):
+    """The same run with every frame's gate closed in frames.csv (a recording that is one long
+    flush) sees no wall at all; with the flush frames' gate closed, as the run had it, it sees
+    what it saw."""
+    from endomd_batch.coverage.compute import compute_coverage
+    from endomd_batch.coverage.settings import CoverageSettings
+
+    _, _, _, outs = run
+    copy = tmp_path / outs.root.name
+    shutil.copytree(outs.root, copy, ignore=shutil.ignore_patterns("checkpoints", "online"))
+    same = compute_coverage(copy, copy / "frames.h5", CoverageSettings())
+    assert same.fraction == json.loads(outs.coverage_json.read_text())["fraction"] > 0
+    rows = list(csv.DictReader((copy / "frames.csv").open()))
+    with (copy / "frames.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows({**r, "gate": "0"} for r in rows)
+    blind = compute_coverage(copy, copy / "frames.h5", CoverageSettings())
+    doc = json.loads((copy / "coverage.json").read_text())
+    assert blind.fraction == 0.0 and doc["frames_used"] == 0 and doc["n_holes"] == 1

@@ -236,7 +236,7 @@ def test_report_pages_load_cleanly_offline_with_every_image(browser, cohort):
                       for p in (cohort["root"] / seq / "transient").glob("*.exr"))
         if seq == cohort["ids"][0]:
             assert covered, url  # the planted mask
-        want = ["rho.png", "strip.png", "trajectory.png"]
+        want = ["coverage_map.png", "rho.png", "strip.png", "trajectory.png"]
         assert names == sorted(want + ["lens_strip.png"] * covered), url
         assert all(done and width > 0 for _, done, width in sub["images"]), sub["images"]
         assert "What the colours mean" in sub["text"] and "albedo" in sub["text"]
