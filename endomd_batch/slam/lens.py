@@ -1,34 +1,11 @@
-"""Lens evidence m_t(u): camera-attached artefacts told from the tissue by how they move.
+"""Lens evidence m_t(u): camera-attached artefacts told from the tissue by how they move
+(README "Lens evidence": the hypotheses, abstention, the accumulation and their settings).
 
-A drop or a piece of debris on the lens stays at its pixel while the camera moves; the tissue
-moves with the rigid flow that the frame's depth D_t, the intrinsics K and the tracked poses
-predict. Both motions are known per pixel, so each pixel can be asked which of two hypotheses
-explains it, on the raw frames, with no learned weights and no static model:
-
-  scene  I_t(u) ≈ I_{t−k}(u + f(u)),  f the rigid flow from D_t, K and T_{t−k}^{-1} T_t
-  lens   I_t(u) ≈ I_{t−k}(u)
-
-for gaps k (frames) to earlier *reliable* frames. Appearance is compared with a zero-mean
-normalised cross-correlation (NCC) of small patches of the high-passed log image: the scope's
-light moves with it, so brightness changes smoothly with distance and angle — a multiplicative
-field that the log turns into an additive one and the high-pass removes, and whatever gain and
-offset remain inside a patch the NCC ignores. (Without the high-pass the image-fixed shading of
-the periphery would itself look camera-attached.)
-
-A pixel abstains (no evidence either way) where the two hypotheses predict nearly the same patch
-(rigid flow below `min_flow_px`), where its patch has no texture, where the warp leaves the valid
-image of frame t−k or lands on a surface that frame could not see (occlusion), and on frames
-whose pose is not reliable (gate closed). Evidence accumulates in image coordinates — where the
-artefact stays — as log-odds that decay toward the prior with a half-life in frames, so it builds
-over a few frames and fades once a flush has washed the lens. "Both hypotheses fail" (the inside
-of a refracting drop, which shows a moving, magnified scene; a specular highlight; a new
-artefact whose earlier frames showed tissue) accumulates as a second log-odds field: such pixels
-are not trusted by the static map even while they are not called lens. Closed rims of lens
-evidence have their interiors filled (a drop's rim is fixed; its inside refracts the moving
-scene: `lens_mask.py`).
-
-All functions are pure except `LensEvidence`, the accumulator, whose whole state is in
-`state_dict` (arrays and frame positions; the frames themselves are re-read on resume).
+A lens artefact stays at its pixel while the tissue moves with the rigid flow that D_t, K and
+the tracked poses predict; each pixel is scored for both (NCC of the high-passed log image
+against earlier reliable frames) and the evidence accumulates as decaying log-odds in image
+coordinates. All functions are pure except `LensEvidence`, the accumulator, whose whole state is
+in `state_dict` (the frames themselves are re-read on resume); rims are closed by lens_mask.py.
 """
 
 from __future__ import annotations

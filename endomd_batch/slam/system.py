@@ -1,35 +1,10 @@
-"""The per-sequence online loop: a state machine over INIT, TRACKING and LOST.
+"""The per-sequence online loop: a state machine over INIT, TRACKING and LOST (README "The SLAM",
+"Architecture": per frame and the paper's equations, function by function).
 
-Per frame (paper sec. 3.1, with the recovery the hard case needs), `SlamSystem.process` picks
-the handler of the current mode, which returns an `Outcome` (pose, path, the track that decided
-it, reliable); `_commit` is the one place that applies it (trajectory, mode, chain, keyframes),
-following the transition table `next_mode` (slam/loop_state.py); then (slam/frame_tail.py) the
-lens evidence is updated, the frame is mapped, its transient render handed on and its row logged.
-
-INIT      the first frame is the first keyframe, at the identity.
-TRACKING  match against the reference keyframe (`_track`), weight the matches by the previous
-          frame's transient mask (Eq. 1: slam/tracker.py `transient_weights`, the mask from
-          `_tracking_mask`), solve T_tk (Eq. 2: slam/tracker.py `track`), gate (Eq. 3:
-          slam/gate.py `gate`). Gate open → accept, keyframe policy. Gate closed → recover now
-          (below); failing that → LOST.
-LOST      the static map is frozen; the pose follows a constant-velocity motion prior
-          (slam/motion.py). Recovery: relocalize (Eq. 4: slam/relocalize.py `choose`) over up to
-          |C_t| keyframes retrieved by global descriptor, plus a view rendered from the static
-          map along the motion prior's path; or, once `reanchor_frames` consecutive frames track
-          reliably against each other, re-anchor at the motion-prior pose and resume TRACKING
-          from a new keyframe. On recovery the blind frames' poses are interpolated between the
-          last reliable pose and the recovered one (an offline tool may revise them).
-
-Mapping follows safe mapping (Eq. 5: slam/gate.py `maps_static`): the static field is mapped
-only on reliable frames, or on every frame without memory. With memory.enabled = false the loop
-is the paper's baseline: every frame is tracked against the last keyframe and mapped; no gate,
-no relocalization.
-
-Decomposition (sec. 3.2): every processed frame gets a transient set — fitted jointly with the
-static field when the frame is mapped, alone over the frozen static render when it is not. Its
-rendered alpha α^t_t weights the matches of the next frame (Eq. 1), and is handed, with the
-transient colour, to the `on_transient` callback (the stage writes the EXR masks). Sets live
-while their frame is in the mapping window.
+`SlamSystem.process` runs the current mode's handler, which returns an `Outcome`; `_commit` alone
+applies it, following the transition table `next_mode` (loop_state.py); the frame's tail — lens
+evidence, mapping (safe mapping, Eq. 5), the transient hand-on, the log row — is frame_tail.py.
+With memory.enabled = false the loop is the paper's baseline (no gate, no relocalization).
 """
 
 from __future__ import annotations
