@@ -32,11 +32,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from endomd_batch.coverage.compute import compute_coverage  # noqa: E402
+from endomd_batch.coverage.compute import compute_coverage, recorded_grid  # noqa: E402
 from endomd_batch.data.framestore import FrameStore  # noqa: E402
 from endomd_batch.evaluate.coverage import (  # noqa: E402
     coverage_metrics,
-    grid_arrays,
+    truly_blind,
     truth_on_grid,
 )
 from endomd_batch.evaluate.sequence import run_config  # noqa: E402
@@ -61,9 +61,10 @@ def kinds(frames: int) -> list[tuple[str, dict]]:
 def seen_blind(out: Path, gt: Path, map_from_world: np.ndarray) -> float | None:
     """Share of the true blind cells past the first START_MM that the tool calls seen."""
     doc = json.loads((out / "coverage.json").read_text())
-    observed, _, _, s = grid_arrays(doc)
-    true_area, true_seen, _ = truth_on_grid(doc, gt, map_from_world)
-    blind = (true_area > 0) & (true_seen < 0.5 * true_area) & (s[:, None] > s[0] + START_MM)
+    grid = recorded_grid(doc)
+    observed = grid.observed
+    blind = truly_blind(*truth_on_grid(doc, gt, map_from_world)[:2]) \
+        & (grid.s[:, None] > grid.s[0] + START_MM)
     return float(observed[blind].mean()) if blind.any() else None
 
 

@@ -18,6 +18,7 @@ import pytest
 import yaml
 from cohortfactory import write_cohort
 
+from endomd_batch.coverage.compute import recorded_grid
 from endomd_batch.coverage.obj_io import read_coverage_obj
 from endomd_batch.coverage.ply_io import read_coverage_ply
 from endomd_batch.data.synth import SynthSpec, generate_sequence
@@ -56,7 +57,7 @@ def test_outputs_agree_with_each_other_and_the_truth_is_kept(run):
     v2, f2, obs_f = read_coverage_obj(outs.coverage_obj)
     g = doc["grid"]
     assert len(v) == g["rows"] * g["cols"] and np.allclose(v, v2, atol=1e-4) and (f == f2).all()
-    observed = np.array([[c == "1" for c in r] for r in g["observed"]]).reshape(-1)
+    observed = recorded_grid(doc).observed.reshape(-1)
     assert (obs_v == observed).all()
     assert (obs_f == (obs_v[f].sum(axis=1) >= 2)).all()
     area = np.asarray(g["area_mm2"]).reshape(-1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import filecmp
 import json
 import shutil
@@ -38,12 +39,7 @@ class Interrupt(Exception):
 def online(store, tmp_path_factory) -> Path:
     """A sequence folder holding only the online SLAM's outputs (in online/)."""
     out = tmp_path_factory.mktemp("seq")
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        run_slam_stage(store, out / "online", load_config(None, OVERRIDES))
-    finally:
-        torch.set_num_threads(n)
+    _online_slam(store, out)
     return out
 
 
@@ -52,14 +48,25 @@ def _copy_online(online: Path, dst: Path) -> Path:
     return dst
 
 
-def _refine(store: Path, out: Path, progress=None, overrides: list[str] = ()):
+@contextlib.contextmanager
+def _one_thread():
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return run_refine_stage(store, out, load_config(None, OVERRIDES + list(overrides)),
-                                progress=progress)
+        yield
     finally:
         torch.set_num_threads(n)
+
+
+def _online_slam(store: Path, out: Path) -> None:
+    with _one_thread():
+        run_slam_stage(store, out / "online", load_config(None, OVERRIDES))
+
+
+def _refine(store: Path, out: Path, progress=None, overrides: list[str] = ()):
+    with _one_thread():
+        return run_refine_stage(store, out, load_config(None, OVERRIDES + list(overrides)),
+                                progress=progress)
 
 
 @pytest.fixture(scope="module")
@@ -210,12 +217,7 @@ def test_on_a_clean_lens_the_pass_calls_nothing_and_keeps_the_map(tmp_path):
     store = tmp_path / "frames.h5"
     ingest_sequence(tmp_path / "s", store, IngestSettings(width_px=84, height_px=67))
     out = tmp_path / "seq"
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        run_slam_stage(store, out / "online", load_config(None, OVERRIDES))
-    finally:
-        torch.set_num_threads(n)
+    _online_slam(store, out)
     _refine(store, out)
     called = [float((read_exr_channels(p)["Y"] >= 0.5).mean())
               for p in sorted((out / "transient").glob("*.exr"))]

@@ -20,7 +20,7 @@ from endomd_batch.coverage.observe import FrameRays, camera_rays, observed_cells
 from endomd_batch.coverage.ply_io import write_coverage_ply
 from endomd_batch.coverage.settings import CoverageSettings
 from endomd_batch.coverage.source_view import SourceCamera, source_camera, source_points
-from endomd_batch.coverage.tube import TubeGrid, build_tube, tube_triangles
+from endomd_batch.coverage.tube import TubeGrid, build_tube, cell_index, tube_triangles
 from endomd_batch.errors import InputError
 from endomd_batch.export.frames_csv import FrameRow, read_frames_csv
 from endomd_batch.outputs_contract import SequenceOutputs
@@ -67,8 +67,9 @@ def _views(outs: SequenceOutputs, store, rows: list[FrameRow], by_frame: dict, s
     from endomd_batch.export.exr import mask_name, read_alpha_exr
 
     position = {int(f): i for i, f in enumerate(store.frame_index)}
-    view = scope_view(store)
-    cam, flat = camera_rays(store.K, store.width, store.height, settings.pixel_stride)
+    if source is None:  # the store's view: its lit pixels and its sampled rays, once
+        view = scope_view(store)
+        cam, flat = camera_rays(store.K, store.width, store.height, settings.pixel_stride)
     for r in rows:
         f = r.frame
         if not r.gate or f not in by_frame or f not in position:
@@ -77,9 +78,9 @@ def _views(outs: SequenceOutputs, store, rows: list[FrameRow], by_frame: dict, s
         mask = outs.masks / mask_name(f)
         if mask.is_file():
             alpha = read_alpha_exr(mask)
-            if alpha.shape != view.shape:
+            if alpha.shape != (store.height, store.width):
                 raise InputError(f"mask is {alpha.shape[1]}x{alpha.shape[0]}, frames are "
-                                 f"{view.shape[1]}x{view.shape[0]}", mask)
+                                 f"{store.width}x{store.height}", mask)
             lens_ok = alpha < settings.lens_alpha
         if source is not None:
             yield FrameRays(by_frame[f], source_points(source, f, store.K, lens_ok),
@@ -104,6 +105,37 @@ def centreline_of(doc: dict) -> Centreline:
                          ("s", "points", "tangent", "normal", "binormal")})
 
 
+@dataclass(frozen=True)
+class RecordedGrid:
+    """The unrolled grid a coverage.json recorded (the reader of `grid_json`)."""
+
+    s: np.ndarray  # (S,) cell centres, mm
+    cell_mm: float
+    cell_deg: float
+    observed: np.ndarray  # (S, A) bool
+    labels: np.ndarray  # (S, A) hole numbers, 0 outside the listed holes
+    area: np.ndarray  # (S, A) mm²
+
+    @property
+    def angle_deg(self) -> np.ndarray:
+        return (np.arange(self.observed.shape[1]) + 0.5) * self.cell_deg
+
+    def cell_of(self, s: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                     np.ndarray]:
+        return cell_index(s, angle_deg, float(self.s[0]), self.cell_mm, self.cell_deg,
+                          *self.observed.shape)
+
+
+def recorded_grid(doc: dict) -> RecordedGrid:
+    g = doc["grid"]
+    observed = np.array([[c == "1" for c in row] for row in g["observed"]], bool)
+    return RecordedGrid(s=g["s0_mm"] + np.arange(g["rows"]) * g["cell_mm"],
+                        cell_mm=float(g["cell_mm"]), cell_deg=float(g["cell_deg"]),
+                        observed=observed,
+                        labels=np.asarray(g["hole"], np.int64).reshape(observed.shape),
+                        area=np.asarray(g["area_mm2"], np.float64).reshape(observed.shape))
+
+
 def grid_json(grid: TubeGrid, observed: np.ndarray, labels: np.ndarray) -> dict:
     return {"s0_mm": round(float(grid.s[0]), 5), "cell_mm": grid.cell_mm,
             "cell_deg": grid.cell_deg, "rows": len(grid.s), "cols": len(grid.angle_deg),
@@ -125,8 +157,9 @@ def _document(grid: TubeGrid, line: Centreline, observed: np.ndarray, labels: np
         hole_rows.append(d)
     return {
         "schema_version": SCHEMA_VERSION,
-        "definition": "observed: a primary ray of a gate-open frame, outside its lens mask, "
-                      "hit the reconstructed surface in the cell",
+        "definition": "observed: primary rays of gate-open frames, outside their lens masks, "
+                      "met the wall (at their depth, else on mesh.ply) in at least half of the "
+                      "cell's parts",
         "fraction": round(seen / total, 6) if total > 0 else 0.0,
         "explored_length_mm": round(float(s_cam.max() - s_cam.min()), 3),
         "wall_area_mm2": round(total, 3),
@@ -163,8 +196,7 @@ def compute_coverage(out_dir: Path, store_path: Path, settings: CoverageSettings
     line = centreline_from_poses(poses, settings.centreline_smoothing_mm, pad_mm=5.0)
     s_cam, _, _ = line.locate(poses[:, :3, 3])
     lo, hi = float(s_cam.min()), float(s_cam.max())
-    grid = build_tube(scene, line, lo, max(hi, lo + settings.cell_mm), settings.cell_mm,
-                      settings.angle_cells)
+    grid = build_tube(scene, line, lo, hi, settings.cell_mm, settings.angle_cells)
     n_views = sum(1 for r in rows if r.gate and r.frame in by_frame)
     with FrameStore(store_path) as store:
         source = (source_camera(store, settings.pixel_stride)

@@ -27,8 +27,8 @@ class Hole:
 
 
 def label_blind(blind: np.ndarray) -> np.ndarray:
-    """(S, A) int32 labels of the 8-connected components of `blind`, joined across the 0°/360°
-    seam; 0 outside them, components numbered 1… in order of first cell (row-major)."""
+    """(S, A) int32 labels 1… of the 8-connected components of `blind`, joined across the
+    0°/360° seam; 0 outside them."""
     n, lab = cv2.connectedComponents(blind.astype(np.uint8), connectivity=8)
     parent = np.arange(n)
 
@@ -38,27 +38,15 @@ def label_blind(blind: np.ndarray) -> np.ndarray:
             i = parent[i]
         return i
 
-    a = blind.shape[1]
-    rows = blind.shape[0]
-    for r in range(rows):  # the seam: column A-1 touches column 0 in rows r-1, r, r+1
-        if not blind[r, a - 1]:
-            continue
-        for rr in (r - 1, r, r + 1):
-            if 0 <= rr < rows and blind[rr, 0]:
+    rows, a = blind.shape
+    for r in np.flatnonzero(blind[:, a - 1]):  # column A-1 touches column 0 in rows r-1…r+1
+        for rr in range(max(r - 1, 0), min(r + 2, rows)):
+            if blind[rr, 0]:
                 x, y = root(lab[r, a - 1]), root(lab[rr, 0])
-                if x != y:
-                    parent[max(x, y)] = min(x, y)
+                parent[max(x, y)] = min(x, y)
     roots = np.array([root(i) for i in range(n)])
-    # renumber in row-major order of first appearance, so labels are deterministic
-    flat = roots[lab].reshape(-1)
-    order = {}
-    for v in flat[flat > 0]:
-        if v not in order:
-            order[v] = len(order) + 1
-    out = np.zeros_like(flat)
-    for v, k in order.items():
-        out[flat == v] = k
-    return out.reshape(blind.shape).astype(np.int32)
+    # consecutive numbers, background (label 0, its own root) staying 0
+    return np.unique(roots, return_inverse=True)[1][lab].astype(np.int32)
 
 
 def find_holes(blind: np.ndarray, area: np.ndarray, s: np.ndarray, angle_deg: np.ndarray,

@@ -42,12 +42,19 @@ class TubeGrid:
 
     def cell_of(self, s: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                      np.ndarray]:
-        """(row, column, inside) of tube coordinates; rows outside the explored length are
-        clipped and flagged False in `inside`."""
-        row = np.floor((np.asarray(s) - self.s[0]) / self.cell_mm + 0.5).astype(np.int64)
-        col = np.floor(np.asarray(angle_deg) / self.cell_deg).astype(np.int64) % len(self.angle_deg)
-        inside = (row >= 0) & (row < len(self.s))
-        return np.clip(row, 0, len(self.s) - 1), col, inside
+        return cell_index(s, angle_deg, float(self.s[0]), self.cell_mm, self.cell_deg,
+                          len(self.s), len(self.angle_deg))
+
+
+def cell_index(s: np.ndarray, angle_deg: np.ndarray, s_first: float, cell_mm: float,
+               cell_deg: float, n_rows: int, n_cols: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row, column, inside) of tube coordinates on a grid whose first row is centred at
+    `s_first`; rows outside the explored length are clipped and flagged False in `inside`."""
+    row = np.floor((np.asarray(s) - s_first) / cell_mm + 0.5).astype(np.int64)
+    col = np.floor(np.asarray(angle_deg) / cell_deg).astype(np.int64) % n_cols
+    inside = (row >= 0) & (row < n_rows)
+    return np.clip(row, 0, n_rows - 1), col, inside
 
 
 def ring_directions(line: Centreline, s: np.ndarray, angle_deg: np.ndarray

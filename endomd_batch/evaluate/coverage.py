@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endomd_batch.coverage.compute import centreline_of
+from endomd_batch.coverage.compute import centreline_of, recorded_grid
 from endomd_batch.coverage.holes import find_holes
 from endomd_batch.coverage.obj_io import read_coverage_obj
 from endomd_batch.errors import InputError
@@ -28,59 +28,45 @@ def _unavailable(reason: str) -> dict:
     return {"available": False, "reason": reason}
 
 
-def grid_arrays(doc: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    g = doc["grid"]
-    observed = np.array([[c == "1" for c in row] for row in g["observed"]], bool)
-    labels = np.asarray(g["hole"], np.int64).reshape(observed.shape)
-    area = np.asarray(g["area_mm2"], np.float64).reshape(observed.shape)
-    s = g["s0_mm"] + np.arange(g["rows"]) * g["cell_mm"]
-    return observed, labels, area, s
-
-
 def truth_on_grid(doc: dict, truth: Path, map_from_world: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, float]:
     """(true wall area per cell, its observed part, true fraction over the explored length)."""
     line = centreline_of(doc)
-    g = doc["grid"]
-    observed, _, area, s_cells = grid_arrays(doc)
+    grid = recorded_grid(doc)
     v, f, obs = read_coverage_obj(truth)
     v = v @ map_from_world[:3, :3].T + map_from_world[:3, 3]
     tri = v[f]
-    centroid = tri.mean(axis=1)
     face_area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
                                      axis=1)
-    # only faces near the explored stretch can lie in it (a cheap cut before the k-NN)
-    lo, hi = s_cells[0] - g["cell_mm"], s_cells[-1] + g["cell_mm"]
-    pts = line.at(np.clip(s_cells, line.s[0], line.s[-1]))[0]
-    reach = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1).max() / 2 + 60.0
-    near = np.linalg.norm(centroid - pts.mean(axis=0), axis=1) < reach
-    s, angle, rho = line.locate(centroid[near])
-    row = np.floor((s - s_cells[0]) / g["cell_mm"] + 0.5).astype(np.int64)
-    col = np.floor(angle / g["cell_deg"]).astype(np.int64) % g["cols"]
-    inside = (s >= lo + g["cell_mm"] / 2) & (s < hi - g["cell_mm"] / 2)
-    wall = rho <= FAR_FACE * float(doc["median_radius_mm"])
-    keep = inside & wall & (row >= 0) & (row < g["rows"])
-    a = face_area[near][keep]
-    o = obs[near][keep]
-    cell = row[keep] * g["cols"] + col[keep]
-    n = g["rows"] * g["cols"]
-    true_area = np.bincount(cell, a, minlength=n).reshape(observed.shape)
-    true_seen = np.bincount(cell, a * o, minlength=n).reshape(observed.shape)
+    s, angle, rho = line.locate(tri.mean(axis=1))
+    row, col, inside = grid.cell_of(s, angle)
+    keep = inside & (rho <= FAR_FACE * float(doc["median_radius_mm"]))
+    a, o = face_area[keep], obs[keep]
+    cell = row[keep] * grid.observed.shape[1] + col[keep]
+    n = grid.observed.size
+    true_area = np.bincount(cell, a, minlength=n).reshape(grid.observed.shape)
+    true_seen = np.bincount(cell, a * o, minlength=n).reshape(grid.observed.shape)
     total = float(a.sum())
     return true_area, true_seen, float((a * o).sum() / total) if total > 0 else float("nan")
 
 
+def truly_blind(true_area: np.ndarray, true_seen: np.ndarray) -> np.ndarray:
+    """Cells with true wall of which less than half was seen."""
+    return (true_area > 0) & (true_seen < 0.5 * true_area)
+
+
 def compare(doc: dict, truth: Path, map_from_world: np.ndarray) -> dict:
     """The figures of one coverage against one ground-truth coverage mesh."""
-    observed, labels, area, s = grid_arrays(doc)
+    grid = recorded_grid(doc)
+    labels = grid.labels
     true_area, true_seen, true_fraction = truth_on_grid(doc, truth, map_from_world)
     have = true_area > 0
-    true_blind = have & (true_seen < 0.5 * true_area)
-    pred_blind = have & ~observed
+    true_blind = truly_blind(true_area, true_seen)
+    pred_blind = have & ~grid.observed
     union = int((true_blind | pred_blind).sum())
     iou = float((true_blind & pred_blind).sum() / union) if union else 1.0
-    angles = (np.arange(observed.shape[1]) + 0.5) * doc["grid"]["cell_deg"]
-    true_labels, true_holes = find_holes(true_blind, true_area, s, angles, HOLE_MM2)
+    true_labels, true_holes = find_holes(true_blind, true_area, grid.s, grid.angle_deg,
+                                         HOLE_MM2)
     found = sum(bool((labels[true_labels == h.label] > 0).any()) for h in true_holes)
     big = [h for h in doc["holes"] if h["area_mm2"] >= HOLE_MM2]
     false = sum(not bool(true_blind[labels == h["id"]].any()) for h in big)

@@ -107,14 +107,14 @@ def generate_sequence(out_root: Path, spec: SynthSpec, workers: int = 2) -> Synt
             # the mesh is independent of the frames: write it while they render
             mesh_job = pool.submit(_write_mesh, gt_dir / "mesh.ply", scene.colon, scene.texture)
             write = lambda i: frames.write(i, seq_dir, gt_dir)  # noqa: E731
-            if workers > 1:
-                written = list(pool.map(write, range(spec.frames)))
-            else:
-                written = [write(i) for i in range(spec.frames)]
+            written = (pool.map(write, range(spec.frames)) if workers > 1
+                       else (write(i) for i in range(spec.frames)))
+            labels, seen, seen_clear = _fold_in(written, len(scene.colon.triangles))
             mesh_job.result()
-        labels = [w.labels for w in written]
-        _write_coverage(seq_dir / SOURCE_COVERAGE_NAME, gt_dir / GT_CLEAR_COVERAGE_NAME,
-                        scene.colon, written)
+        # the colon mesh as ray-cast, each face flagged observed, in C3VDv2's convention
+        for path, observed in ((seq_dir / SOURCE_COVERAGE_NAME, seen),
+                               (gt_dir / GT_CLEAR_COVERAGE_NAME, seen_clear)):
+            write_coverage_obj(path, scene.colon.vertices, scene.colon.triangles, observed)
         lines = ["frame,flush,drop_fraction,debris_fraction"
                  + (",film_fraction" if spec.film_count else "")]
         lines += [f"{i},{f},{d:.6f},{b:.6f}" + (f",{m:.6f}" if spec.film_count else "")
@@ -250,15 +250,16 @@ class _FrameMaker:
         return _Written((int(self.envelope[i] > 0), fd, fb, fm), seen, clear)
 
 
-def _write_coverage(dataset_path: Path, clear_path: Path, colon: ColonMesh,
-                    written: list[_Written]) -> None:
-    """The colon mesh (as ray-cast) with each face flagged observed, in C3VDv2's convention."""
-    faces = colon.triangles
-    for path, attr in ((dataset_path, "seen"), (clear_path, "seen_clear")):
-        observed = np.zeros(len(faces), bool)
-        for w in written:
-            observed[getattr(w, attr)] = True
-        write_coverage_obj(path, colon.vertices, faces, observed)
+def _fold_in(written, n_faces: int) -> tuple[list, np.ndarray, np.ndarray]:
+    """(labels per frame, faces seen, faces seen clear) of the frames' `_Written`s, folded in as
+    they arrive, so no frame's face list is kept."""
+    seen, seen_clear = np.zeros(n_faces, bool), np.zeros(n_faces, bool)
+    labels = []
+    for w in written:
+        seen[w.seen] = True
+        seen_clear[w.seen_clear] = True
+        labels.append(w.labels)
+    return labels, seen, seen_clear
 
 
 def _write_mesh(path: Path, colon: ColonMesh, texture: MucosaTexture) -> None:
